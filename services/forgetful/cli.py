@@ -1,0 +1,53 @@
+"""The ``forgetful`` command line. Parsing only: every command calls into the library.
+
+Errors of type :class:`~forgetful.errors.ForgetfulError` (bad input, unusable resources) become one
+line on stderr and exit code 2; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import typer
+
+from .errors import ForgetfulError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Train context estimators for adaptive RL with round-wise random data deletion.")
+
+
+@app.command("envs")
+def envs_cmd(as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table.")) -> None:
+    """List every contextual environment with its features (name, default, lower, upper)."""
+    from .envs import list_envs
+
+    data = list_envs()
+    if as_json:
+        typer.echo(json.dumps(data, indent=1))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table("environment", "feature", "default", "lower", "upper")
+    for e in data:
+        for i, f in enumerate(e["features"]):
+            t.add_row(e["name"] if i == 0 else "", f["name"], str(f["default"]), str(f["lower"]), str(f["upper"]))
+    Console().print(t)
+
+
+# Sub-command registration: each room keeps its own commands; they are attached here.
+# (keep this marker line: helpers add registrations below it)
+# -- registrations --
+
+
+def main() -> None:
+    try:
+        app()
+    except ForgetfulError as e:
+        typer.echo(f"error: {e}", err=True)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

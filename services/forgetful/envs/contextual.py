@@ -1,0 +1,119 @@
+"""Contextual gymnasium environments: a wrapper that owns the context and re-applies it on reset."""
+
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from .registry import EnvSpec, get_spec
+
+
+class ContextualEnv(gym.Wrapper):
+    """A gymnasium env whose dynamics follow ``context``.
+
+    Invariants: the context is validated against the feature bounds when set; it is written into
+    the *unwrapped instance* (never a class or module) before every inner ``reset()`` and, where
+    reset rebuilds the physics (LunarLander), again right after it. A new context set between
+    episodes takes effect at the next ``reset()``.
+    """
+
+    def __init__(self, env: gym.Env, spec: EnvSpec, context: Mapping[str, float] | None = None):
+        super().__init__(env)
+        self.spec_ = spec
+        self._context = spec.full_context(context)
+        self._apply_before()
+
+    @property
+    def context(self) -> dict[str, float]:
+        """The full context (every feature) this env uses from its next reset on."""
+        return dict(self._context)
+
+    def set_context(self, context: Mapping[str, float] | None) -> None:
+        self._context = self.spec_.full_context(context)
+
+    def _apply_before(self) -> None:
+        if self.spec_.before_reset is not None:
+            self.spec_.before_reset(self.env, self._context)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        if options and "context" in options:
+            self.set_context(options["context"])
+        self._apply_before()
+        obs, info = self.env.reset(seed=seed, options=options)
+        if self.spec_.after_reset is not None:
+            self.spec_.after_reset(self.env, self._context)
+        info = dict(info)
+        info["context"] = self.context
+        return obs, info
+
+
+def make(name: str, context: Mapping[str, float] | None = None, seed: int | None = None,
+         **kwargs: Any) -> gym.Env:
+    """A ``gymnasium.Env`` for registry environment ``name`` whose dynamics follow ``context``.
+
+    ``context`` maps feature names to values; features left out stay at their defaults. An unknown
+    name or feature, or a value outside the bounds, raises :class:`~forgetful.envs.ContextError`.
+    ``seed`` seeds the first ``reset()`` and the action space.
+    """
+    spec = get_spec(name)
+    if spec.backend == "brax":
+        from .brax_env import BraxGymEnv
+
+        env: gym.Env = BraxGymEnv(spec, context=context, **kwargs)
+    else:
+        env = ContextualEnv(gym.make(spec.env_id, **{**spec.make_kwargs, **kwargs}), spec, context)
+    if seed is not None:
+        env.action_space.seed(seed)
+        env._forgetful_seed = seed  # type: ignore[attr-defined]
+        env.reset(seed=seed)
+    return env
+
+
+def make_vec(name: str, contexts: Sequence[Mapping[str, float] | None], seed: int | None = None,
+             autoreset_mode: gym.vector.AutoresetMode = gym.vector.AutoresetMode.DISABLED,
+             **kwargs: Any) -> gym.vector.VectorEnv:
+    """Many copies of one environment, copy ``i`` with ``contexts[i]``, stepped as one batch.
+
+    gymnasium environments become a ``SyncVectorEnv`` (autoreset disabled by default: the caller
+    resets finished copies with ``options={"reset_mask": mask}`` and may give each a new context
+    first with :func:`set_contexts`); Brax environments become one vmapped batch with a per-copy
+    system (:class:`~forgetful.envs.brax_env.BraxVectorEnv`).
+    """
+    spec = get_spec(name)
+    ctxs = [spec.full_context(c) for c in contexts]
+    if not ctxs:
+        raise ValueError("make_vec needs at least one context")
+    if spec.backend == "brax":
+        from .brax_env import BraxVectorEnv
+
+        venv: gym.vector.VectorEnv = BraxVectorEnv(spec, ctxs, **kwargs)
+    else:
+        fns = [(lambda c=c: ContextualEnv(gym.make(spec.env_id, **{**spec.make_kwargs, **kwargs}),
+                                          spec, c)) for c in ctxs]
+        venv = gym.vector.SyncVectorEnv(fns, autoreset_mode=autoreset_mode)
+    if seed is not None:
+        venv.action_space.seed(seed)
+        venv.reset(seed=seed)
+    return venv
+
+
+def set_contexts(venv: gym.vector.VectorEnv, contexts: Sequence[Mapping[str, float] | None],
+                 indices: Sequence[int] | None = None) -> None:
+    """Give copies ``indices`` (all by default) new contexts; each takes effect at its next reset."""
+    if hasattr(venv, "set_contexts"):
+        venv.set_contexts(contexts, indices)  # Brax batch
+        return
+    envs = venv.envs  # SyncVectorEnv
+    idx = list(range(len(envs))) if indices is None else list(indices)
+    if len(idx) != len(contexts):
+        raise ValueError(f"{len(contexts)} contexts for {len(idx)} copies")
+    for i, c in zip(idx, contexts):
+        envs[i].set_context(c)
+
+
+def context_array(spec: EnvSpec, features: Sequence[str], contexts: Sequence[Mapping[str, float]]) -> np.ndarray:
+    """Contexts as an (N, F) float64 array in ``features`` order."""
+    return np.array([[float(spec.full_context(c)[f]) for f in features] for c in contexts],
+                    dtype=np.float64).reshape(len(contexts), len(features))

@@ -17,6 +17,11 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="Train context estimators for adaptive RL with round-wise random data deletion.")
 
 
+@app.callback()
+def _root() -> None:
+    """Train context estimators for adaptive RL with round-wise random data deletion."""
+
+
 @app.command("envs")
 def envs_cmd(as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table.")) -> None:
     """List every contextual environment with its features (name, default, lower, upper)."""

@@ -44,6 +44,17 @@ def envs_cmd(as_json: bool = typer.Option(False, "--json", help="Print JSON inst
 # Sub-command registration: each room keeps its own commands; they are attached here.
 # (keep this marker line: helpers add registrations below it)
 # -- registrations --
+from .store.cli import app as _store_app  # noqa: E402
+
+app.add_typer(_store_app, name="store")
+from .runtime.cli import estimators_cmd, run_cmd  # noqa: E402
+
+app.command("run")(run_cmd)
+app.command("estimators")(estimators_cmd)
+from .theory.cli import app as _theory_app  # noqa: E402
+app.add_typer(_theory_app, name="theory")
+from .policy.cli import train_policy_cmd  # noqa: E402
+app.command("train-policy")(train_policy_cmd)
 
 
 def main() -> None:

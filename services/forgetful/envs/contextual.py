@@ -10,7 +10,7 @@ import numpy as np
 from .registry import EnvSpec, get_spec
 
 
-class ContextualEnv(gym.Wrapper):
+class ContextualEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """A gymnasium env whose dynamics follow ``context``.
 
     Invariants: the context is validated against the feature bounds when set; it is written into
@@ -19,8 +19,10 @@ class ContextualEnv(gym.Wrapper):
     episodes takes effect at the next ``reset()``.
     """
 
-    def __init__(self, env: gym.Env, spec: EnvSpec, context: Mapping[str, float] | None = None):
-        super().__init__(env)
+    def __init__(self, env: gym.Env, spec: EnvSpec | str, context: Mapping[str, float] | None = None):
+        spec = get_spec(spec) if isinstance(spec, str) else spec
+        gym.utils.RecordConstructorArgs.__init__(self, spec=spec.name, context=dict(context or {}))
+        gym.Wrapper.__init__(self, env)
         self.spec_ = spec
         self._context = spec.full_context(context)
         self._apply_before()

@@ -1,0 +1,41 @@
+"""The robustness gap and the mean gap between J* (UP-true) and J_pi (UP fed by an estimator).
+
+Per evaluation set s and context c the relative shortfall is ``(J*(c) - J_pi(c)) / |J*(c)|``: the
+denominator is the *magnitude* of J*, so the sign of the shortfall says whether the estimator did
+worse (positive) or better (negative) than the true context, even where every return is negative
+(Pendulum, MountainCar, Acrobot). The robustness gap of a set is the maximum over its contexts;
+the mean gap is the mean. Over sets we report the mean and the *population* standard deviation
+(``ddof = 0``: the sets are the whole population measured, not a sample of a larger one).
+A J* of exactly 0 makes the shortfall undefined: it is an error, never silently skipped.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import ForgetfulError
+
+
+def _shortfall(j_star, j_pi) -> np.ndarray:
+    js = np.atleast_2d(np.asarray(j_star, dtype=np.float64))
+    jp = np.atleast_2d(np.asarray(j_pi, dtype=np.float64))
+    if js.shape != jp.shape:
+        raise ForgetfulError(f"J* has shape {js.shape} but J_pi {jp.shape}; they must match (sets, contexts)")
+    if js.size == 0:
+        raise ForgetfulError("empty J* / J_pi")
+    if np.any(js == 0):
+        s, c = np.argwhere(js == 0)[0]
+        raise ForgetfulError(f"J*(c) is 0 for set {s}, context {c}: the relative gap is undefined there")
+    return (js - jp) / np.abs(js)
+
+
+def robustness_gap(j_star, j_pi) -> dict:
+    """``{"mean", "std", "per_set"}``: per set max_c (J* - J_pi) / |J*|; mean and population std over sets."""
+    per = _shortfall(j_star, j_pi).max(axis=1)
+    return {"mean": float(per.mean()), "std": float(per.std(ddof=0)), "per_set": [float(x) for x in per]}
+
+
+def mean_gap(j_star, j_pi) -> dict:
+    """``{"mean", "std", "per_set"}``: per set the mean shortfall over contexts; mean and population std over sets."""
+    per = _shortfall(j_star, j_pi).mean(axis=1)
+    return {"mean": float(per.mean()), "std": float(per.std(ddof=0)), "per_set": [float(x) for x in per]}

@@ -1,0 +1,343 @@
+"""Training a universal policy and writing its artifact folder.
+
+``train_policy`` trains on the context-augmented observation (a new training context every
+episode), keeps the best checkpoint by periodic deterministic evaluation on a few *validation*
+contexts (drawn from the training distribution with a seed of their own, never the evaluation
+sets), then writes the folder and computes J*(c) for every evaluation context (plus the
+default-context and random baselines, for the record).
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..envs import (ContextSet, get_spec, make, sample_eval_sets, sample_train, save_contexts)
+from ..errors import ForgetfulError
+from . import algos
+from .universal import MANIFEST_FORMAT, SB3Net, UniversalPolicy
+
+VALIDATION_SEED_OFFSET = 10_000
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """One universal-policy training run.
+
+    Attributes:
+        env: registry environment name.
+        features: the varied context features (``"g,l"`` or a tuple), in observation order.
+        out: the artifact folder to write (created; an existing manifest there is refused unless
+            ``overwrite``).
+        algo: ``ppo``, ``ddpg``, ``td3``, ``sac``, ``dqn`` (SB3) or ``brax-ppo``/``brax-sac``;
+            ``None`` picks the environment's reference algorithm.
+        steps: environment steps; ``None`` is the rl-zoo budget times ``2F + 1`` (the paper's).
+        seed: seeds the training contexts, the networks, the env copies and the context draws.
+        n_train_contexts: how many training contexts are sampled (300 as in the reference).
+        checkpoint_every: steps between validation evaluations; ``None`` means about 20 per run.
+        checkpoint_contexts: validation contexts per evaluation.
+        checkpoint_episodes: episodes per validation context.
+        eval_episodes: episodes per evaluation context for J* (10 as in the reference).
+        eval_seed: reset-seed base for J* (see ``forgetful.evaluate.episode_seed``).
+        n_eval_sets: evaluation sets (5 as in the reference; seeds 100, 101, ...).
+        eval_set_size: contexts per evaluation set (100 as in the reference).
+        eval_max_steps: cut every evaluation episode after this many steps (``None``: the env's own
+            limit); recorded in ``j_star.json`` and reused by every later evaluation.
+        baselines: also record the default-context and random-policy returns in ``j_star.json``.
+        threads: torch intra-op threads (1 keeps a shared machine usable).
+        progress: show a progress bar.
+        overwrite: replace an existing artifact in ``out``.
+        overrides: hyperparameters replacing the defaults (each key must be one the algorithm has;
+            an unknown key is an error, never ignored).
+        command: the command line recorded in the manifest (the CLI fills it in).
+    """
+
+    env: str
+    features: tuple[str, ...] | str
+    out: Path
+    algo: str | None = None
+    steps: int | None = None
+    seed: int = 0
+    n_train_contexts: int = 300
+    checkpoint_every: int | None = None
+    checkpoint_contexts: int = 8
+    checkpoint_episodes: int = 1
+    eval_episodes: int = 10
+    eval_seed: int = 0
+    n_eval_sets: int = 5
+    eval_set_size: int = 100
+    eval_max_steps: int | None = None
+    baselines: bool = True
+    threads: int = 1
+    progress: bool = True
+    overwrite: bool = False
+    overrides: dict[str, Any] = field(default_factory=dict)
+    command: str | None = None
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for name in ("forgetful", "stable-baselines3", "torch", "gymnasium", "numpy", "safetensors",
+                 "box2d", "mujoco", "brax", "jax", "flax"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def _resolve(cfg: PolicyConfig) -> tuple[str, tuple[str, ...], str, int]:
+    spec = get_spec(cfg.env)
+    feats = spec.resolve_features(cfg.features)
+    algo = cfg.algo or algos.default_algo(spec.name)
+    if spec.backend == "brax":
+        if algo not in algos.BRAX_ALGOS:
+            raise ForgetfulError(f"algorithm {algo!r} cannot train Brax env {spec.name!r}; valid: "
+                                 f"{', '.join(algos.BRAX_ALGOS)}")
+    elif algo not in algos.SB3_ALGOS:
+        raise ForgetfulError(f"unknown algorithm {algo!r} for {spec.name!r}; valid: {', '.join(algos.SB3_ALGOS)}")
+    steps = cfg.steps if cfg.steps is not None else algos.default_steps(spec.name, len(feats))
+    if steps <= 0:
+        raise ForgetfulError(f"--steps must be positive, got {steps}")
+    if cfg.seed < 0:
+        raise ForgetfulError(f"--seed must be non-negative, got {cfg.seed}")
+    return spec.name, feats, algo, int(steps)
+
+
+def _prepare_out(cfg: PolicyConfig) -> Path:
+    out = Path(cfg.out)
+    if (out / "manifest.json").exists() and not cfg.overwrite:
+        raise ForgetfulError(f"{out} already holds a policy (manifest.json); choose another --out or overwrite")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def train_policy(cfg: PolicyConfig) -> Path:
+    """Train, write the artifact folder ``cfg.out``, compute J*; returns the folder."""
+    env, feats, algo, steps = _resolve(cfg)
+    out = _prepare_out(cfg)
+    train_set = sample_train(env, feats, cfg.n_train_contexts, cfg.seed)
+    if algo in algos.BRAX_ALGOS:
+        from .brax_train import train_brax
+
+        manifest = train_brax(cfg, env, feats, algo, steps, train_set, out)
+    else:
+        manifest = _train_sb3(cfg, env, feats, algo, steps, train_set, out)
+    save_contexts(out / "train_contexts.json", train_set)
+    save_contexts(out / "eval_contexts.json", sample_eval_sets(env, feats, cfg.n_eval_sets, cfg.eval_set_size))
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    compute_j_star(out, episodes=cfg.eval_episodes, seed=cfg.eval_seed, baselines=cfg.baselines,
+                   max_steps=cfg.eval_max_steps)
+    return out
+
+
+def compute_j_star(folder: str | Path, episodes: int = 10, seed: int = 0, baselines: bool = True,
+                   batch: int | None = None, max_steps: int | None = None) -> dict[str, Any]:
+    """(Re)compute ``j_star.json`` of a policy folder: J* per eval set and context, and baselines."""
+    from ..evaluate.returns import default_baseline, random_returns, true_returns
+
+    pol = UniversalPolicy.load(folder)
+    sets = pol.eval_sets()
+    t0 = time.perf_counter()
+    js = [true_returns(pol, s, episodes, seed, batch, max_steps).tolist() for s in sets]
+    data: dict[str, Any] = {"episodes": episodes, "seed": seed, "max_steps": max_steps, "deterministic": True,
+                            "sets": [s.seed for s in sets], "j_star": js}
+    data["j_star_seconds"] = round(time.perf_counter() - t0, 2)
+    if baselines:
+        t1 = time.perf_counter()
+        data["j_default"] = [default_baseline(pol, s, episodes, seed, batch, max_steps).tolist() for s in sets]
+        data["j_random"] = [random_returns(pol.env, pol.features, s, episodes, seed, batch, max_steps).tolist()
+                            for s in sets]
+        data["baseline_seconds"] = round(time.perf_counter() - t1, 2)
+    data["summary"] = {k: float(np.mean(data[k])) for k in ("j_star", "j_default", "j_random") if k in data}
+    Path(folder, "j_star.json").write_text(json.dumps(data))
+    return data
+
+
+# -- SB3 ---------------------------------------------------------------------------------------------
+
+def _sb3_class(algo: str):
+    import stable_baselines3 as sb3
+
+    return {"ppo": sb3.PPO, "ddpg": sb3.DDPG, "td3": sb3.TD3, "sac": sb3.SAC, "dqn": sb3.DQN}[algo]
+
+
+def _sb3_hparams(env: str, algo: str, steps: int, overrides: dict[str, Any]) -> dict[str, Any]:
+    hp = algos.hyperparameters(env, algo)
+    for k, v in overrides.items():
+        if k not in hp and k not in _SB3_ACCEPTED.get(algo, ()):
+            raise ForgetfulError(f"hyperparameter override {k!r} is not a setting of {algo} "
+                                 f"(known: {', '.join(sorted(set(hp) | set(_SB3_ACCEPTED.get(algo, ()))))})")
+        hp[k] = v
+    # A replay buffer or warm-up longer than the run is never used: cap both (recorded as used).
+    if "buffer_size" in hp:
+        hp["buffer_size"] = int(min(hp["buffer_size"], max(steps, 1)))
+    if "learning_starts" in hp:
+        hp["learning_starts"] = int(min(hp["learning_starts"], steps // 2))
+    return hp
+
+
+_SB3_ACCEPTED = {
+    "ppo": ("learning_rate", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range",
+            "ent_coef", "vf_coef", "max_grad_norm", "n_envs", "policy_kwargs"),
+    "ddpg": ("learning_rate", "buffer_size", "learning_starts", "batch_size", "tau", "gamma", "train_freq",
+             "gradient_steps", "action_noise_sigma", "n_envs", "policy_kwargs"),
+    "td3": ("learning_rate", "buffer_size", "learning_starts", "batch_size", "tau", "gamma", "train_freq",
+            "gradient_steps", "action_noise_sigma", "policy_delay", "n_envs", "policy_kwargs"),
+    "sac": ("learning_rate", "buffer_size", "learning_starts", "batch_size", "tau", "gamma", "train_freq",
+            "gradient_steps", "ent_coef", "n_envs", "policy_kwargs"),
+    "dqn": ("learning_rate", "buffer_size", "learning_starts", "batch_size", "tau", "gamma", "train_freq",
+            "gradient_steps", "target_update_interval", "exploration_fraction", "exploration_final_eps",
+            "n_envs", "policy_kwargs"),
+}
+
+
+def _base_manifest(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, backend: str) -> dict[str, Any]:
+    spec = get_spec(env)
+    return {
+        "format": MANIFEST_FORMAT, "env": env, "env_id": spec.env_id, "features": list(feats),
+        "algorithm": algo, "backend": backend, "seed": cfg.seed,
+        "context": {"normalisation": "value / norm", "norms": {f: spec.feature(f).norm for f in feats},
+                    "defaults": {f: spec.feature(f).default for f in feats},
+                    "resampled": "uniformly from the training contexts at every episode reset"},
+        "n_train_contexts": cfg.n_train_contexts,
+        "versions": package_versions(),
+        "command": cfg.command or ("python: forgetful.policy.train_policy(" + repr(_cfg_dict(cfg)) + ")"),
+    }
+
+
+def _cfg_dict(cfg: PolicyConfig) -> dict[str, Any]:
+    d = asdict(cfg)
+    d["out"] = str(d["out"])
+    d.pop("command")
+    return d
+
+
+class _Checkpointer:
+    """Evaluates the live policy on validation contexts and keeps the best inference weights."""
+
+    def __init__(self, env: str, feats: tuple[str, ...], algo: str, val: ContextSet, episodes: int,
+                 manifest: dict[str, Any]):
+        self.env, self.feats, self.algo, self.val, self.episodes = env, feats, algo, val, episodes
+        self.manifest = manifest
+        self.best = -np.inf
+        self.best_state: dict | None = None
+        self.best_step = 0
+        self.history: list[tuple[int, float]] = []
+
+    def __call__(self, policy, step: int) -> float:
+        from ..evaluate.returns import true_returns
+
+        was_training = policy.training
+        up = UniversalPolicy(self.manifest, SB3Net(self.algo, policy, self.manifest))
+        score = float(np.mean(true_returns(up, self.val, self.episodes, seed=7)))
+        policy.train(was_training)
+        self.history.append((int(step), round(score, 3)))
+        if score > self.best:
+            self.best, self.best_step = score, int(step)
+            self.best_state = {k: v.detach().clone() for k, v in
+                               algos.inference_state(self.algo, policy.state_dict()).items()}
+        return score
+
+
+def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, steps: int,
+               train_set: ContextSet, out: Path) -> dict[str, Any]:
+    import torch
+    from safetensors.torch import save_file
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.noise import NormalActionNoise
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from .augment import ContextResamplingEnv
+
+    torch.set_num_threads(max(1, int(cfg.threads)))
+    hp = _sb3_hparams(env, algo, steps, dict(cfg.overrides))
+    recorded = json.loads(json.dumps(hp))
+    n_envs = int(hp.pop("n_envs", 1))
+    sigma = hp.pop("action_noise_sigma", None)
+    pk = hp.pop("policy_kwargs")
+
+    probe = make(env)
+    algos.check_action_space(algo, probe.action_space, env)
+    state_space, action_space = probe.observation_space, probe.action_space
+    probe.close()
+
+    def factory(i: int):
+        return lambda: Monitor(ContextResamplingEnv(make(env), train_set, seed=cfg.seed * 1000 + i))
+
+    venv = DummyVecEnv([factory(i) for i in range(n_envs)])
+    venv.seed(cfg.seed)
+    kwargs: dict[str, Any] = dict(hp)
+    if sigma is not None:
+        a_dim = int(np.prod(action_space.shape))
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(a_dim), float(sigma) * np.ones(a_dim))
+    model = _sb3_class(algo)("MlpPolicy", venv, policy_kwargs=algos.torch_policy_kwargs(pk), seed=cfg.seed,
+                             device="cpu", verbose=0, **kwargs)
+
+    manifest = _base_manifest(cfg, env, feats, algo, "sb3")
+    from .augment import augmented_space
+
+    manifest.update({
+        "policy_class": algos.policy_class(algo).__name__,
+        "policy_kwargs": pk,
+        "hyperparameters": recorded,
+        "observation": {"layout": "[context_norm (F), state (obs_dim)]", "context_dim": len(feats),
+                        "state_dim": int(np.prod(state_space.shape)),
+                        "space": algos.space_to_json(augmented_space(state_space, len(feats)))},
+        "action_space": algos.space_to_json(action_space),
+        "weights": "inference part of the SB3 policy state_dict (prefixes "
+                   + ", ".join(repr(p) for p in algos.INFERENCE_PREFIXES[algo]) + ")",
+    })
+    val = sample_train(env, feats, cfg.checkpoint_contexts, cfg.seed + VALIDATION_SEED_OFFSET)
+    ckpt = _Checkpointer(env, feats, algo, val, cfg.checkpoint_episodes, manifest)
+    every = int(cfg.checkpoint_every or max(steps // 20, 1))
+
+    class _Cb(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.last = 0
+            self.bar = _progress(steps, cfg.progress, f"{env} {algo}")
+
+        def _on_step(self) -> bool:
+            self.bar.update(self.model.num_timesteps - self.bar.n)
+            if self.model.num_timesteps - self.last >= every:
+                self.last = self.model.num_timesteps
+                s = ckpt(self.model.policy, self.model.num_timesteps)
+                self.bar.set_postfix(val=f"{s:.1f}", best=f"{ckpt.best:.1f}")
+            return True
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=steps, callback=_Cb())
+    ckpt(model.policy, model.num_timesteps)  # the final weights compete too
+    seconds = time.perf_counter() - t0
+    venv.close()
+    state = {k: v.contiguous() for k, v in ckpt.best_state.items()}
+    save_file(state, str(out / "policy.safetensors"), metadata={"format": MANIFEST_FORMAT, "algorithm": algo})
+    (out / "policy.safetensors").chmod(0o644)  # package data: readable by everyone, like the JSON files
+    manifest.update({
+        "steps": int(model.num_timesteps), "steps_requested": steps, "train_seconds": round(seconds, 1),
+        "checkpoint": {"every": every, "contexts": cfg.checkpoint_contexts, "episodes": cfg.checkpoint_episodes,
+                       "validation_seed": cfg.seed + VALIDATION_SEED_OFFSET, "best_step": ckpt.best_step,
+                       "best_return": round(ckpt.best, 3), "history": ckpt.history},
+        "threads": cfg.threads,
+    })
+    return manifest
+
+
+def _progress(total: int, enabled: bool, desc: str):
+    from tqdm.auto import tqdm
+
+    tty = sys.stderr.isatty()
+    return tqdm(total=total, desc=desc, disable=not enabled, unit="step", dynamic_ncols=True,
+                mininterval=0.5 if tty else 30.0)

@@ -1,0 +1,250 @@
+"""The universal policy K(s, c): loading an artifact folder and batched, seeded action selection.
+
+An artifact folder holds ``manifest.json`` (plain data: how to rebuild the network),
+``policy.safetensors`` (its weights), ``train_contexts.json``, ``eval_contexts.json`` and
+``j_star.json``. Nothing is unpickled: the SB3 ``.zip`` format is never written or read.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from ..envs import ContextSet, get_spec, load_contexts
+from ..errors import ForgetfulError
+from . import algos
+from .augment import augment
+
+MANIFEST_FORMAT = "forgetful-policy/1"
+_REQUIRED = ("format", "env", "features", "algorithm", "backend", "policy_kwargs", "observation",
+             "action_space", "steps", "seed")
+
+
+class PolicyArtifactError(ForgetfulError):
+    """A policy folder that is missing, incomplete or inconsistent (the message names the file)."""
+
+
+def read_manifest(path: str | Path) -> dict[str, Any]:
+    """The validated manifest of a policy folder, or :class:`PolicyArtifactError` naming what is wrong."""
+    d = Path(path)
+    mf = d / "manifest.json"
+    if not mf.is_file():
+        raise PolicyArtifactError(f"{d} is not a policy folder: {mf} is missing")
+    try:
+        m = json.loads(mf.read_text())
+    except json.JSONDecodeError as e:
+        raise PolicyArtifactError(f"{mf} is not valid JSON: {e}") from None
+    if not isinstance(m, dict):
+        raise PolicyArtifactError(f"{mf} must hold a JSON object")
+    missing = [k for k in _REQUIRED if k not in m]
+    if missing:
+        raise PolicyArtifactError(f"{mf} lacks the keys {', '.join(missing)}")
+    if m["format"] != MANIFEST_FORMAT:
+        raise PolicyArtifactError(f"{mf} has format {m['format']!r}; this version reads {MANIFEST_FORMAT!r}")
+    spec = get_spec(m["env"])
+    spec.resolve_features(m["features"])
+    return m
+
+
+class UniversalPolicy:
+    """K(s, c) for one environment and feature list.
+
+    Attributes:
+        env: registry name of the environment.
+        features: the context features, in the column order of every context array.
+        manifest: the folder's manifest (plain data).
+        dir: the folder it was loaded from (``None`` for a policy held in memory during training).
+        discrete: whether actions are integers.
+
+    Invariant: ``act`` sees the *normalised* context (value / feature norm) and the raw state and
+    builds ``[context, state]`` itself, so callers never lay out the observation by hand.
+    """
+
+    def __init__(self, manifest: dict[str, Any], net: Any, directory: Path | None = None):
+        self.manifest = manifest
+        self.env: str = manifest["env"]
+        self.features: tuple[str, ...] = tuple(manifest["features"])
+        self.algorithm: str = manifest["algorithm"]
+        self.dir = directory
+        self._net = net
+        self.action_space = algos.space_from_json(manifest["action_space"])
+        self.discrete = isinstance(self.action_space, gym.spaces.Discrete)
+        self.state_dim = int(manifest["observation"]["state_dim"])
+        self.spec = get_spec(self.env)
+
+    # -- loading ---------------------------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | Path) -> "UniversalPolicy":
+        d = Path(path)
+        m = read_manifest(d)
+        wf = d / "policy.safetensors"
+        if not wf.is_file():
+            raise PolicyArtifactError(f"{d} has a manifest but no policy.safetensors")
+        if m["backend"] == "sb3":
+            net = _load_sb3(m, wf)
+        elif m["backend"] == "brax":
+            from .brax_train import load_brax_net
+
+            net = load_brax_net(m, wf)
+        else:
+            raise PolicyArtifactError(f"{d / 'manifest.json'}: unknown backend {m['backend']!r}; valid: sb3, brax")
+        return cls(m, net, d)
+
+    # -- artifact contents -----------------------------------------------------------------------
+    def _need_dir(self) -> Path:
+        if self.dir is None:
+            raise ForgetfulError("this policy is held in memory (not loaded from a folder)")
+        return self.dir
+
+    def eval_sets(self) -> list[ContextSet]:
+        sets = load_contexts(self._need_dir() / "eval_contexts.json")
+        return sets if isinstance(sets, list) else [sets]
+
+    def train_contexts(self) -> ContextSet:
+        s = load_contexts(self._need_dir() / "train_contexts.json")
+        if isinstance(s, list):
+            raise PolicyArtifactError(f"{self.dir}/train_contexts.json holds a list; expected one set")
+        return s
+
+    def j_star_data(self) -> dict[str, Any]:
+        f = self._need_dir() / "j_star.json"
+        if not f.is_file():
+            raise PolicyArtifactError(f"{self.dir} has no j_star.json (train-policy writes it)")
+        return json.loads(f.read_text())
+
+    def j_star(self) -> np.ndarray:
+        """J*(c) per evaluation set and context, (n_sets, n_ctx)."""
+        return np.asarray(self.j_star_data()["j_star"], dtype=np.float64)
+
+    # -- acting ----------------------------------------------------------------------------------
+    def act(self, states: np.ndarray, contexts_norm: np.ndarray, deterministic: bool = True,
+            rng: np.random.Generator | None = None) -> np.ndarray:
+        """Actions for N rows: (N,) int64 for discrete envs, (N, act_dim) float32 otherwise.
+
+        Stochastic actions (``deterministic=False``) draw all randomness from ``rng`` (required), so
+        a seeded generator reproduces them: discrete PPO samples its action probabilities, DQN is
+        epsilon-greedy with its final exploration rate, DDPG/TD3 add Gaussian noise of
+        ``0.1 * (high - low) / 2``, PPO/SAC sample their Gaussian (SAC through its tanh squashing);
+        continuous actions are clipped to the action bounds.
+        """
+        s = np.asarray(states, dtype=np.float32)
+        c = np.asarray(contexts_norm, dtype=np.float32)
+        if s.ndim != 2 or s.shape[1] != self.state_dim:
+            raise ForgetfulError(f"states must be (N, {self.state_dim}) for {self.env}; got {s.shape}")
+        if c.ndim != 2 or c.shape != (s.shape[0], len(self.features)):
+            raise ForgetfulError(f"contexts must be (N, {len(self.features)}) matching {s.shape[0]} states; got {c.shape}")
+        if not deterministic and rng is None:
+            raise ForgetfulError("stochastic actions need a numpy Generator `rng` (so they are seeded)")
+        obs = augment(s, c)
+        return self._net.act(obs, deterministic, rng)
+
+
+# -- SB3 networks ------------------------------------------------------------------------------------
+
+class SB3Net:
+    """Batched inference over an SB3 policy module (no SB3 algorithm object, no env needed)."""
+
+    def __init__(self, algo: str, policy: Any, manifest: dict[str, Any]):
+        self.algo = algo
+        self.policy = policy.eval()
+        hp = manifest.get("hyperparameters", {})
+        self.eps = float(hp.get("exploration_final_eps", 0.05))
+        self.noise = float(hp.get("action_noise_sigma", 0.1))
+        space = policy.action_space
+        self.discrete = isinstance(space, gym.spaces.Discrete)
+        if not self.discrete:
+            self.low = space.low.astype(np.float32)
+            self.high = space.high.astype(np.float32)
+
+    def _unscale(self, a: np.ndarray) -> np.ndarray:
+        # SB3's squashed actors (SAC, TD3/DDPG) work in [-1, 1].
+        return self.low + 0.5 * (a + 1.0) * (self.high - self.low)
+
+    def act(self, obs: np.ndarray, deterministic: bool, rng: np.random.Generator | None) -> np.ndarray:
+        import torch
+
+        with torch.no_grad():
+            x = torch.as_tensor(obs, dtype=torch.float32)
+            p = self.policy
+            if self.algo == "ppo":
+                dist = p.get_distribution(x)
+                if self.discrete:
+                    probs = dist.distribution.probs.numpy().astype(np.float64)
+                    if deterministic:
+                        return probs.argmax(axis=1).astype(np.int64)
+                    return _sample_categorical(probs, rng)
+                mean = dist.distribution.mean.numpy()
+                if not deterministic:
+                    std = dist.distribution.stddev.numpy()
+                    mean = mean + std * rng.standard_normal(mean.shape)
+                return np.clip(mean, self.low, self.high).astype(np.float32)
+            if self.algo == "dqn":
+                q = p.q_net(x).numpy()
+                a = q.argmax(axis=1).astype(np.int64)
+                if not deterministic:
+                    explore = rng.random(len(a)) < self.eps
+                    a = np.where(explore, rng.integers(q.shape[1], size=len(a)), a).astype(np.int64)
+                return a
+            if self.algo in ("ddpg", "td3"):
+                a = p.actor(x).numpy()
+                if not deterministic:
+                    a = a + self.noise * rng.standard_normal(a.shape)
+                return np.clip(self._unscale(np.clip(a, -1.0, 1.0)), self.low, self.high).astype(np.float32)
+            if self.algo == "sac":
+                mean, log_std, _ = p.actor.get_action_dist_params(x)
+                u = mean.numpy()
+                if not deterministic:
+                    u = u + np.exp(log_std.numpy()) * rng.standard_normal(u.shape)
+                return np.clip(self._unscale(np.tanh(u)), self.low, self.high).astype(np.float32)
+        raise ForgetfulError(f"unknown SB3 algorithm {self.algo!r}")
+
+
+def _sample_categorical(probs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    cdf = np.cumsum(probs, axis=1)
+    cdf[:, -1] = 1.0
+    u = rng.random((probs.shape[0], 1))
+    return (u > cdf).sum(axis=1).astype(np.int64)
+
+
+def sb3_from_state(manifest: dict[str, Any], state: dict) -> SB3Net:
+    """Rebuild the SB3 policy described by ``manifest`` and load ``state`` (inference part) into it."""
+    algo = manifest["algorithm"]
+    obs_space = algos.space_from_json(manifest["observation"]["space"])
+    act_space = algos.space_from_json(manifest["action_space"])
+    policy = algos.build_policy(algo, obs_space, act_space, manifest["policy_kwargs"])
+    missing, unexpected = policy.load_state_dict(state, strict=False)
+    keep = algos.INFERENCE_PREFIXES[algo]
+    bad_missing = [k for k in missing if k.startswith(keep) and not _is_training_only(algo, k)]
+    if unexpected or bad_missing:
+        raise PolicyArtifactError(f"policy.safetensors does not match the network in the manifest: "
+                                  f"missing {bad_missing[:5]}, unexpected {list(unexpected)[:5]}")
+    return SB3Net(algo, policy, manifest)
+
+
+def _is_training_only(algo: str, key: str) -> bool:
+    return key.startswith(("actor_target.", "critic.", "critic_target.", "q_net_target."))
+
+
+def _load_sb3(manifest: dict[str, Any], wf: Path) -> SB3Net:
+    from safetensors.torch import load_file
+
+    # The env is built only to check that the spaces the manifest describes are the env's own.
+    spec = get_spec(manifest["env"])
+    if spec.backend == "gymnasium":
+        from ..envs import make
+
+        e = make(manifest["env"])
+        try:
+            want = algos.space_to_json(e.action_space)
+            if want != manifest["action_space"]:
+                raise PolicyArtifactError(f"manifest action space {manifest['action_space']} differs from "
+                                          f"the env's {want}")
+            if int(manifest["observation"]["state_dim"]) != int(np.prod(e.observation_space.shape)):
+                raise PolicyArtifactError("manifest state_dim differs from the env's observation size")
+        finally:
+            e.close()
+    return sb3_from_state(manifest, load_file(str(wf)))

@@ -1,0 +1,87 @@
+"""``forgetful run`` and ``forgetful estimators``: flag parsing only."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from ..errors import ForgetfulError
+
+
+def run_cmd(
+    env: str = typer.Option("pendulum", help="Contextual environment (see `forgetful envs`)."),
+    features: str = typer.Option("g", help="Varied context features, comma-separated."),
+    estimator: str = typer.Option("mlp-narrow", help="mlp-wide, mlp-narrow, lstm or gru."),
+    deletion: str = typer.Option("random", help="random, stale, uniform or none."),
+    alpha: float = typer.Option(0.8, help="Retention fraction in (0, 1]."),
+    rounds: int = typer.Option(6, help="Rounds R."),
+    samples_per_round: int = typer.Option(20000, help="Environment steps collected per round (exact)."),
+    seed: int = typer.Option(0, help="Run seed."),
+    policy: str = typer.Option("", help="Universal policy folder (default: the shipped one)."),
+    actors: int = typer.Option(2, help="Rollout actors."),
+    envs_per_actor: int = typer.Option(16, help="Environment copies per actor, stepped as one batch."),
+    history: int = typer.Option(4, help="k: past state-action pairs the estimator reads."),
+    eval_episodes: int = typer.Option(10, help="Deterministic episodes per evaluation context."),
+    eval_contexts: int = typer.Option(0, help="Evaluation contexts per set (0 = all)."),
+    max_epochs: int = typer.Option(0, help="Cap on training epochs per round (0 = architecture default)."),
+    redis: str = typer.Option("", help="Redis URL (default: $FORGETFUL_REDIS_URL or an embedded server)."),
+    ray_address: str = typer.Option("", help="Ray cluster address (default: $RAY_ADDRESS or a local cluster)."),
+    metrics_port: int = typer.Option(-1, help="Serve Prometheus metrics on this port (0: any free port)."),
+    run_id: str = typer.Option("", help="Store namespace (default: derived from the settings)."),
+    resume: Path = typer.Option(None, help="Continue the interrupted run in this folder."),
+    out: Path = typer.Option(None, help="Output folder for result.json."),
+    quiet: bool = typer.Option(False, help="No progress display."),
+) -> None:
+    """Train a context estimator over rounds with data deletion, evaluate it, write DIR/result.json."""
+    from rich.console import Console
+
+    from .config import RunConfig
+    from .coordinator import Run
+
+    console = Console(stderr=True)
+
+    def progress(msg: str) -> None:
+        if not quiet:
+            console.log(msg)
+
+    if resume is not None:
+        overrides = {"redis": redis, "ray_address": ray_address}
+        if metrics_port >= 0:
+            overrides["metrics_port"] = metrics_port
+        job = Run.resume(resume, overrides, progress)
+    else:
+        if out is None:
+            raise ForgetfulError("--out DIR is required (or --resume DIR)")
+        cfg = RunConfig(env=env, features=tuple(f.strip() for f in features.split(",") if f.strip()),
+                        estimator=estimator, deletion=deletion, alpha=alpha, rounds=rounds,
+                        samples_per_round=samples_per_round, seed=seed, policy=policy, actors=actors,
+                        envs_per_actor=envs_per_actor, history=history, eval_episodes=eval_episodes,
+                        eval_contexts_per_set=eval_contexts, max_epochs=max_epochs, redis=redis,
+                        ray_address=ray_address, metrics_port=metrics_port, run_id=run_id)
+        job = Run(cfg, out, progress)
+    res = job.execute()
+    gap, base = res["robustness_gap"], res["baseline"]["robustness_gap"]
+    mg, bmg = res["mean_gap"], res["baseline"]["mean_gap"]
+    typer.echo(f"robustness gap {gap['mean']:.3f} ± {gap['std']:.3f} (default-context baseline "
+               f"{base['mean']:.3f} ± {base['std']:.3f}); mean gap {mg['mean']:.3f} (baseline {bmg['mean']:.3f}); "
+               f"{res['seconds']:.0f} s; {job.out / 'result.json'}")
+
+
+def estimators_cmd(
+    input_dim: int = typer.Option(23, help="Estimator input size."),
+    output_dim: int = typer.Option(2, help="Context dimension."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+) -> None:
+    """Each estimator architecture with its parameter count and multiply-accumulates per step."""
+    from ..estimator.models import describe
+
+    if input_dim <= 0 or output_dim <= 0:
+        raise ForgetfulError(f"--input-dim {input_dim} and --output-dim {output_dim} must be positive")
+    rows = describe(input_dim, output_dim)
+    if as_json:
+        typer.echo(json.dumps(rows))
+        return
+    for r in rows:
+        typer.echo(f"{r['name']:<11} params {r['params']:>7,}  macs {r['macs']:>7,}")

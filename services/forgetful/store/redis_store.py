@@ -1,0 +1,436 @@
+"""The Redis-backed trajectory store of one run.
+
+Key layout (all keys of a run share the Redis Cluster hash tag ``{run_id}``):
+
+=========================  ======  ===========================================================
+``fg:{run}:schema``        string  the run's :class:`TrajectorySchema` (protobuf), set once
+``fg:{run}:traj``          hash    trajectory id -> encoded Trajectory (protobuf)
+``fg:{run}:idx``           zset    trajectory id, score = origin round (canonical order)
+``fg:{run}:steps``         hash    trajectory id -> T
+``fg:{run}:bytes``         hash    trajectory id -> payload size
+``fg:{run}:count``         hash    ``n:R`` / ``s:R`` / ``b:R`` -> trajectories / steps / bytes of origin round R
+``fg:{run}:tomb``          hash    deleted trajectory id -> round at whose end it was deleted
+``fg:{run}:ends``          hash    round -> JSON report of that round boundary
+``fg:{run}:dels``          hash    round -> newline-joined ids deleted at that boundary
+``fg:{run}:stat``          hash    ``last_round``, ``deleted_total``, ``refused_deleted``
+``fg:{run}:cfg``           hash    ``seed``: the run seed the boundaries were drawn with
+``fg:{run}:corrupt``       set     ids whose stored value did not decode (seen by any reader)
+``fg:{run}:meta:NAME``     string  small blobs (weights, manifests) put by other components
+=========================  ======  ===========================================================
+
+Every count, round and version lives in Redis (never only in this object), so any number of
+processes on any hosts can share a run. The only per-object state is the schema cache (a schema
+never changes once declared) and this reader's corrupt-entry tally.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from concurrent.futures import ThreadPoolExecutor
+from typing import Iterable, Sequence
+
+import numpy as np
+import redis
+from redis.exceptions import ExecAbortError, OutOfMemoryError, ResponseError
+
+from . import lua
+from .deletion import Deletion, RoundDeletion, keep_positions, seed_words
+from .errors import CorruptEntry, SchemaError, StoreError
+from .server import check_no_eviction
+from .trajectory import Trajectory, TrajectorySchema, decode, encode
+
+log = logging.getLogger("forgetful.store")
+
+_RUN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+_META_KEY = re.compile(r"^[A-Za-z0-9._:/-]{1,200}$")
+
+
+def check_run_id(run_id: str) -> str:
+    """``run_id`` if it is usable in key names (letters, digits, ``.``, ``_``, ``-``; at most 128)."""
+    if not isinstance(run_id, str) or not _RUN_ID.match(run_id):
+        raise StoreError(f"run id {run_id!r} is not valid: use 1-128 letters, digits, '.', '_' or '-', "
+                         "starting with a letter or digit")
+    return run_id
+
+
+class _Keys:
+    def __init__(self, run_id: str):
+        p = f"fg:{{{run_id}}}:"
+        self.prefix = p
+        for name in ("schema", "traj", "idx", "steps", "bytes", "count", "tomb", "ends", "dels", "stat", "cfg",
+                     "corrupt"):
+            setattr(self, name, p + name)
+
+    def meta(self, key: str) -> str:
+        return f"{self.prefix}meta:{key}"
+
+    @property
+    def index_keys(self) -> list[str]:
+        return [self.idx, self.traj, self.steps, self.bytes, self.count, self.tomb, self.stat]
+
+    @property
+    def end_keys(self) -> list[str]:
+        return [self.idx, self.traj, self.steps, self.bytes, self.count, self.tomb, self.ends, self.dels, self.stat,
+                self.cfg]
+
+
+def _s(v: bytes | str) -> str:
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+class TrajectoryStore:
+    """All trajectories of one run on one Redis server, and the deletion applied at round ends.
+
+    ``seed`` is the run seed: together with the round number it fixes which trajectories a
+    boundary deletes and which a uniform round trains on. It is recorded at the first boundary and
+    a later boundary with another seed is refused. Writes are checked against the run's schema
+    before anything is sent; writes are idempotent by trajectory id.
+    """
+
+    def __init__(self, client: redis.Redis, run_id: str, seed: int = 0, *, batch_size: int = 64,
+                 batch_bytes: int = 8 << 20, read_batch: int = 256):
+        self.run_id = check_run_id(run_id)
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise StoreError(f"run seed {seed!r} must be a non-negative integer")
+        self.seed = int(seed)
+        kw = getattr(getattr(client, "connection_pool", None), "connection_kwargs", {})
+        if kw.get("decode_responses"):
+            raise StoreError("the Redis client decodes responses to str; the store needs bytes "
+                             "(create it with decode_responses=False, or use forgetful.store.connect)")
+        self.client = client
+        check_no_eviction(client, "this client's server")
+        self.keys = _Keys(run_id)
+        if not 1 <= int(batch_size) <= 1000:  # the index script unpacks a batch onto Lua's stack
+            raise StoreError(f"batch_size {batch_size!r} must be between 1 and 1000")
+        self.batch_size = int(batch_size)
+        self.batch_bytes = int(batch_bytes)
+        self.read_batch = int(read_batch)
+        self._schema: TrajectorySchema | None = None
+        self._pool: ThreadPoolExecutor | None = None
+        self._index = client.register_script(lua.INDEX)
+        self._end = client.register_script(lua.END_ROUND)
+        self.skipped_corrupt = 0
+        """Undecodable or off-schema entries this object has skipped while reading."""
+        self.corrupt_keys: list[str] = []
+        """Where they were, as ``KEY[id]``."""
+
+    def __repr__(self) -> str:
+        return f"TrajectoryStore(run_id={self.run_id!r}, seed={self.seed})"
+
+    # -- schema -----------------------------------------------------------------------------
+    def declare_schema(self, schema: TrajectorySchema) -> TrajectorySchema:
+        """Record ``schema`` as the run's schema; a repeat with the same schema is a no-op.
+
+        Raises SchemaError if the run already has a different schema.
+        """
+        if not isinstance(schema, TrajectorySchema):
+            raise SchemaError(f"declare_schema needs a TrajectorySchema, got {type(schema).__name__}")
+        if not self.client.set(self.keys.schema, schema.to_bytes(), nx=True):
+            existing = self.schema()
+            if existing != schema:
+                raise SchemaError(f"run {self.run_id!r} already has schema {existing.to_dict()}; "
+                                  f"refusing {schema.to_dict()} (use another run id)")
+        self._schema = schema
+        return schema
+
+    def schema(self) -> TrajectorySchema | None:
+        """The run's declared schema, or None if none was declared yet."""
+        if self._schema is None:
+            raw = self.client.get(self.keys.schema)
+            if raw is not None:
+                self._schema = TrajectorySchema.from_bytes(raw)
+        return self._schema
+
+    def _require_schema(self) -> TrajectorySchema:
+        s = self.schema()
+        if s is None:
+            raise SchemaError(f"run {self.run_id!r} has no schema yet: call store.declare_schema("
+                              "TrajectorySchema.of(trajectory)) before adding")
+        return s
+
+    # -- writing ----------------------------------------------------------------------------
+    def add(self, trajs: Iterable[Trajectory]) -> int:
+        """Store ``trajs``; returns how many ids were new (rewrites replace, never duplicate).
+
+        All trajectories are checked against the schema first: one bad trajectory stores nothing.
+        Each batch (``batch_size`` trajectories or ``batch_bytes``) is one MULTI/EXEC transaction,
+        so a concurrent round boundary sees a batch entirely or not at all. Ids already deleted at
+        an earlier boundary are refused silently (counted in ``stats()['refused_deleted']``).
+        """
+        trajs = list(trajs)
+        if not trajs:
+            return 0
+        schema = self._require_schema()
+        for t in trajs:
+            if not isinstance(t, Trajectory):
+                raise SchemaError(f"add() takes Trajectory objects, got {type(t).__name__}")
+            schema.check(t, self.run_id)
+        # Batches: at most batch_size trajectories and (beyond the first) batch_bytes each.
+        bounds, i = [], 0
+        while i < len(trajs):
+            j, size = i, 0
+            while j < len(trajs) and j - i < self.batch_size:
+                size += trajs[j].observations.nbytes + trajs[j].actions.nbytes
+                if j > i and size > self.batch_bytes:
+                    break
+                j += 1
+            bounds.append((i, j))
+            i = j
+        if len(bounds) == 1:
+            return self._write(trajs, [encode(t) for t in trajs], 0)
+        # Encode batch b+1 while batch b is on the wire and in the server (a 2-deep pipeline).
+        # Writes stay in order and stop at the first failed batch.
+        new, pending = 0, None
+        for a, b in bounds:
+            payloads = [encode(t) for t in trajs[a:b]]
+            if pending is not None:
+                new += pending.result()
+            pending = self._writer().submit(self._write, trajs[a:b], payloads, a)
+        return new + pending.result()
+
+    def _writer(self) -> ThreadPoolExecutor:
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"fg-store-{self.run_id}")
+        return self._pool
+
+    def _write(self, trajs: Sequence[Trajectory], payloads: Sequence[bytes], stored_before: int) -> int:
+        args: list = []
+        mapping = {}
+        for t, p in zip(trajs, payloads):
+            tid = t.id
+            mapping[tid] = p
+            args += [tid, int(t.round), t.steps, len(p)]
+        pipe = self.client.pipeline(transaction=True)
+        # One HSET per trajectory: a single variadic HSET of megabytes is about twice as slow.
+        for tid, p in mapping.items():
+            pipe.hset(self.keys.traj, tid, p)
+        self._index(keys=self.keys.index_keys, args=args, client=pipe)
+        try:
+            res = pipe.execute()
+        except (OutOfMemoryError, ExecAbortError) as e:
+            raise StoreError(f"Redis refused a batch of {len(trajs)} trajectories of run {self.run_id!r} "
+                             f"(out of memory under maxmemory with noeviction?): {e}. The first "
+                             f"{stored_before} trajectories of this call were stored, this batch was not; "
+                             "raise maxmemory or free space, then retry (writes are idempotent)") from None
+        except ResponseError as e:
+            if "OOM" in str(e):
+                raise StoreError(f"Redis is out of memory storing run {self.run_id!r}: {e}; {stored_before} "
+                                 "trajectories of this call were stored, this batch was not") from None
+            raise
+        return int(res[-1][0])
+
+    # -- counting ---------------------------------------------------------------------------
+    def _counts(self) -> dict[str, int]:
+        return {_s(k): int(v) for k, v in self.client.hgetall(self.keys.count).items()}
+
+    def count(self) -> int:
+        """Number of stored trajectories."""
+        return int(self.client.zcard(self.keys.idx))
+
+    def count_steps(self) -> int:
+        """Number of stored environment steps (sum of T)."""
+        return sum(v for k, v in self._counts().items() if k.startswith("s:"))
+
+    def count_by_round(self) -> dict[int, int]:
+        """Stored trajectories by origin round (rounds with none left are omitted), ascending."""
+        c = self._counts()
+        out = {int(k[2:]): v for k, v in c.items() if k.startswith("n:") and v > 0}
+        return dict(sorted(out.items()))
+
+    def steps_by_round(self) -> dict[int, int]:
+        """Stored steps by origin round (rounds with none left are omitted), ascending."""
+        c = self._counts()
+        out = {int(k[2:]): v for k, v in c.items() if k.startswith("s:") and c.get("n:" + k[2:], 0) > 0}
+        return dict(sorted(out.items()))
+
+    def ids(self) -> list[str]:
+        """Stored ids in canonical order: by origin round, then by id (bytewise)."""
+        return [_s(m) for m in self.client.zrange(self.keys.idx, 0, -1)]
+
+    def members(self) -> list[tuple[str, int]]:
+        """(id, origin round) of every stored trajectory, in canonical order."""
+        return [(_s(m), int(s)) for m, s in self.client.zrange(self.keys.idx, 0, -1, withscores=True)]
+
+    # -- reading ----------------------------------------------------------------------------
+    def read(self, ids: Sequence[str] | None = None) -> list[Trajectory]:
+        """The stored trajectories (all, in canonical order, or those of ``ids`` in that order).
+
+        Ids not stored (never written, or deleted) are left out. A stored value that does not
+        decode, or does not match the run's schema or its own key, is skipped: counted in
+        :attr:`skipped_corrupt`, its key appended to :attr:`corrupt_keys`, logged, and recorded in
+        Redis for ``stats()``. Nothing in a value is ever executed (no pickle).
+        """
+        ids = self.ids() if ids is None else [str(i) for i in ids]
+        schema = self.schema()
+        out: list[Trajectory] = []
+        for a in range(0, len(ids), self.read_batch):
+            chunk = ids[a:a + self.read_batch]
+            for tid, raw in zip(chunk, self.client.hmget(self.keys.traj, chunk)):
+                if raw is None:
+                    continue
+                try:
+                    t = decode(raw)
+                    if t.id != tid:
+                        raise CorruptEntry(f"value holds trajectory {t.id}, not {tid}")
+                    if schema is not None:
+                        schema.check(t, self.run_id)
+                except (CorruptEntry, SchemaError) as e:
+                    self._corrupt(tid, e)
+                    continue
+                out.append(t)
+        return out
+
+    def _corrupt(self, tid: str, err: Exception) -> None:
+        key = f"{self.keys.traj}[{tid}]"
+        self.skipped_corrupt += 1
+        self.corrupt_keys.append(key)
+        log.warning("skipping corrupt trajectory entry %s: %s", key, err)
+        try:
+            self.client.sadd(self.keys.corrupt, tid)
+        except redis.exceptions.RedisError:  # reporting must not stop a reader
+            pass
+
+    def training_set(self, round: int, deletion: Deletion) -> list[Trajectory]:
+        """What the learner trains on in ``round``.
+
+        ``uniform(alpha)``: a seeded random subset of N - round((1-alpha) N) of the N stored
+        trajectories, drawn afresh each round from (run seed, round). Every other strategy:
+        everything stored (their deletion already happened at the previous boundaries).
+        """
+        _check_round(round)
+        if not isinstance(deletion, Deletion):
+            raise StoreError(f"deletion must be a Deletion value, got {deletion!r}")
+        if deletion.name != "uniform":
+            return self.read()
+        ids = self.ids()
+        keep = keep_positions(len(ids), deletion.alpha, self.seed, round, "uniform")
+        return self.read([ids[p] for p in keep])
+
+    # -- round boundary ---------------------------------------------------------------------
+    def end_round(self, round: int, deletion: Deletion) -> RoundDeletion:
+        """Apply ``deletion`` at the end of ``round``, atomically, and return what it did.
+
+        Random and stale delete exactly round((1-alpha) N) of the N trajectories stored at that
+        instant (see :mod:`forgetful.store.deletion` for the plan); uniform and none delete nothing.
+        A write that races with the boundary lands wholly before it (and may be deleted) or wholly
+        after it (and is kept). Calling it again for the same round changes nothing and returns
+        the recorded report; a different strategy for an ended round, a round not after the last
+        ended one, or another run seed than earlier boundaries used is refused.
+        """
+        _check_round(round)
+        if not isinstance(deletion, Deletion):
+            raise StoreError(f"deletion must be a Deletion value, got {deletion!r}")
+        args = [int(round), deletion.name, repr(deletion.alpha), repr(1.0 - deletion.alpha),
+                *seed_words(self.seed, round, deletion.name), self.seed]
+        try:
+            report_raw, joined = self._end(keys=self.keys.end_keys, args=args)
+        except ResponseError as e:
+            raise StoreError(f"run {self.run_id!r}: cannot end round {round}: {e}") from None
+        rep = json.loads(report_raw)
+        joined = _s(joined)
+        result = RoundDeletion(round=int(rep["round"]), strategy=rep["strategy"], alpha=float(rep["alpha"]),
+                               before=int(rep["before"]), deleted=int(rep["deleted"]),
+                               remaining=int(rep["remaining"]),
+                               deleted_ids=tuple(joined.split("\n")) if joined else ())
+        if (result.strategy, result.alpha) != (deletion.name, deletion.alpha):
+            raise StoreError(f"run {self.run_id!r}: round {round} already ended with "
+                             f"{result.strategy}({result.alpha:g}), not {deletion}")
+        return result
+
+    def round_reports(self) -> list[RoundDeletion]:
+        """Every recorded round boundary, by round (without deleted ids)."""
+        out = []
+        for _, v in self.client.hgetall(self.keys.ends).items():
+            rep = json.loads(v)
+            out.append(RoundDeletion(round=int(rep["round"]), strategy=rep["strategy"], alpha=float(rep["alpha"]),
+                                     before=int(rep["before"]), deleted=int(rep["deleted"]),
+                                     remaining=int(rep["remaining"])))
+        return sorted(out, key=lambda r: r.round)
+
+    # -- statistics -------------------------------------------------------------------------
+    def stats(self) -> dict:
+        """A JSON-ready summary: totals and per-origin-round trajectories/steps/bytes, boundaries,
+        deletions so far, corrupt entries seen, and memory (payload bytes; server memory)."""
+        c = self._counts()
+        by_round: dict[str, dict[str, int]] = {}
+        for k, v in c.items():
+            kind, r = k.split(":", 1)
+            d = by_round.setdefault(r, {"trajectories": 0, "steps": 0, "bytes": 0})
+            d[{"n": "trajectories", "s": "steps", "b": "bytes"}[kind]] = v
+        by_round = {r: d for r, d in sorted(by_round.items(), key=lambda kv: int(kv[0])) if d["trajectories"] > 0}
+        st = {_s(k): int(v) for k, v in self.client.hgetall(self.keys.stat).items()}
+        schema = self.schema()
+        pipe = self.client.pipeline(transaction=False)
+        pipe.zcard(self.keys.idx)
+        pipe.scard(self.keys.corrupt)
+        pipe.hlen(self.keys.tomb)
+        n, corrupt, tomb = pipe.execute()
+        return {
+            "run_id": self.run_id,
+            "schema": schema.to_dict() if schema else None,
+            "trajectories": int(n),
+            "steps": sum(d["steps"] for d in by_round.values()),
+            "by_origin_round": by_round,
+            "rounds_ended": [r.to_dict() for r in self.round_reports()],
+            "deleted_total": st.get("deleted_total", 0),
+            "deleted_ids_remembered": int(tomb),
+            "refused_rewrites_of_deleted": st.get("refused_deleted", 0),
+            "corrupt_entries_seen": int(corrupt),
+            "memory": {"payload_bytes": sum(d["bytes"] for d in by_round.values()),
+                       "server_used_memory_bytes": server_memory(self.client)},
+        }
+
+    # -- small blobs ------------------------------------------------------------------------
+    def put_meta(self, key: str, value: bytes) -> None:
+        """Store the bytes ``value`` under the run's metadata ``key`` (e.g. published weights)."""
+        if not isinstance(key, str) or not _META_KEY.match(key):
+            raise StoreError(f"meta key {key!r} is not valid: 1-200 of letters, digits and . _ : / -")
+        if not isinstance(value, (bytes, bytearray, memoryview)):
+            raise StoreError(f"meta value for {key!r} must be bytes (serialise it first), got {type(value).__name__}")
+        self.client.set(self.keys.meta(key), bytes(value))
+
+    def get_meta(self, key: str) -> bytes | None:
+        """The bytes stored under ``key``, or None."""
+        if not isinstance(key, str) or not _META_KEY.match(key):
+            raise StoreError(f"meta key {key!r} is not valid: 1-200 of letters, digits and . _ : / -")
+        return self.client.get(self.keys.meta(key))
+
+    def drop(self) -> int:
+        """Delete every key of the run (trajectories, index, reports, meta); returns keys removed."""
+        removed = 0
+        batch: list = []
+        for k in self.client.scan_iter(match=self.keys.prefix + "*", count=1000):
+            batch.append(k)
+            if len(batch) >= 500:
+                removed += self.client.unlink(*batch)
+                batch = []
+        if batch:
+            removed += self.client.unlink(*batch)
+        self._schema = None
+        return int(removed)
+
+
+def _check_round(round: object) -> None:
+    if isinstance(round, bool) or not isinstance(round, (int, np.integer)) or round < 0:
+        raise StoreError(f"round {round!r} must be a non-negative integer")
+
+
+def server_memory(client: redis.Redis) -> int | None:
+    """``used_memory`` of the server in bytes, or None where INFO is not permitted."""
+    try:
+        return int(client.info("memory").get("used_memory"))
+    except (redis.exceptions.ResponseError, TypeError, ValueError):
+        return None
+
+
+def list_runs(client: redis.Redis) -> list[str]:
+    """Run ids that have any key on this server, sorted."""
+    runs = set()
+    for k in client.scan_iter(match="fg:{*}:*", count=1000):
+        k = _s(k)
+        a, b = k.find("{"), k.find("}")
+        if 0 < a < b:
+            runs.add(k[a + 1:b])
+    return sorted(runs)

@@ -1,0 +1,1 @@
+"""The paper's Section VI as a tool: exact ridge-regression deletion analysis (:mod:`.ridge`)."""

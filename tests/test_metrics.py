@@ -1,0 +1,247 @@
+"""RunMetrics: the run's Prometheus metrics, read back, linted by promtool, served over HTTP."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import socket
+import subprocess
+import time
+import urllib.request
+
+import psutil
+import pytest
+from prometheus_client import REGISTRY, generate_latest
+from prometheus_client.parser import text_string_to_metric_families
+
+from forgetful.errors import ForgetfulError
+from forgetful.metrics import BASE_LABELS, PHASES, RunMetrics, policy_lag_of
+
+BASE = {"run_id": "run-a", "env": "pendulum", "estimator": "mlp-narrow", "strategy": "random"}
+ALLOWED_EXTRA_LABELS = {"phase", "origin_round", "kind", "le"}
+IN_CI = os.environ.get("CI", "").lower() == "true"
+
+
+def new(run_id: str = "run-a") -> RunMetrics:
+    return RunMetrics(run_id, BASE["env"], BASE["estimator"], BASE["strategy"])
+
+
+def exercise(m: RunMetrics) -> None:
+    """Call every recording method once or more, the way a 3-round run would."""
+    m.planned(rounds=3, samples_per_round=2000)
+    for r in (1, 2, 3):
+        m.round_started(r)
+        with m.phase("collect"):
+            pass
+        m.trajectories_written(10, 2000)
+        m.policy_lag([policy_lag_of(r, r - 1)] * 10)
+        m.rollout_throughput(12345.5)
+        m.store_composition({k: 10 for k in range(1, r + 1)})
+        m.observe_phase("train", 0.75)
+        m.losses(0.5 / r, 0.6 / r)
+        m.learner_throughput(99000.0)
+        m.observe_phase("publish", 0.002)
+        m.weights_version(r)
+        m.observe_phase("delete", 0.01)
+        m.trajectories_deleted(2)
+    m.corrupt_entries(1)
+    m.observe_phase("evaluate", 3.0)
+    m.robustness_gap(0.25, baseline=0.6)
+    m.run_finished()
+
+
+def test_series_known_to_exist_are_exported_from_the_start():
+    m = new()
+    for name in ("forgetful_trajectories_written_total", "forgetful_env_steps_total",
+                 "forgetful_trajectories_deleted_total", "forgetful_store_corrupt_entries_total",
+                 "forgetful_policy_lag_rounds_count", "forgetful_round", "forgetful_weights_version"):
+        assert m.sample(name) == 0.0, name
+    for p in PHASES:
+        assert m.sample("forgetful_phase_duration_seconds_count", {"phase": p}) == 0.0
+    # Not measured yet: NaN, never a misleading 0.
+    assert math.isnan(m.sample("forgetful_estimator_train_loss"))
+    for kind in ("adaptive", "baseline"):
+        assert math.isnan(m.sample("forgetful_robustness_gap", {"kind": kind}))
+    assert m.sample("forgetful_run_start_timestamp_seconds") == pytest.approx(time.time(), abs=60)
+
+
+def test_values_read_back_after_a_run():
+    m = new()
+    exercise(m)
+    s = m.sample
+    assert s("forgetful_round") == 3
+    assert s("forgetful_rounds_planned") == 3 and s("forgetful_round_step_budget") == 2000
+    assert s("forgetful_trajectories_written_total") == 30
+    assert s("forgetful_env_steps_total") == 6000
+    assert s("forgetful_trajectories_deleted_total") == 6
+    assert s("forgetful_store_corrupt_entries_total") == 1
+    assert s("forgetful_store_trajectories", {"origin_round": 3}) == 10
+    assert s("forgetful_estimator_train_loss") == pytest.approx(0.5 / 3)
+    assert s("forgetful_estimator_val_loss") == pytest.approx(0.2)
+    assert s("forgetful_weights_version") == 3
+    assert s("forgetful_policy_lag_rounds_count") == 30
+    assert s("forgetful_policy_lag_rounds_bucket", {"le": "0.0"}) == 30
+    assert s("forgetful_rollout_env_steps_per_second") == 12345.5
+    assert s("forgetful_learner_samples_per_second") == 99000.0
+    assert s("forgetful_robustness_gap", {"kind": "adaptive"}) == 0.25
+    assert s("forgetful_robustness_gap", {"kind": "baseline"}) == 0.6
+    assert s("forgetful_phase_duration_seconds_count", {"phase": "train"}) == 3
+    assert s("forgetful_phase_duration_seconds_sum", {"phase": "train"}) == pytest.approx(2.25)
+    assert s("forgetful_phase_duration_seconds_count", {"phase": "collect"}) == 3
+    assert s("forgetful_run_end_timestamp_seconds") > 0
+
+
+def test_store_composition_zeroes_vanished_rounds():
+    m = new()
+    m.store_composition({1: 10, 2: 10})
+    m.store_composition({2: 7, 3: 10})
+    assert m.sample("forgetful_store_trajectories", {"origin_round": 1}) == 0
+    assert m.sample("forgetful_store_trajectories", {"origin_round": 2}) == 7
+    assert m.sample("forgetful_store_trajectories", {"origin_round": 3}) == 10
+    m.store_composition({})
+    assert all(m.sample("forgetful_store_trajectories", {"origin_round": k}) == 0 for k in (1, 2, 3))
+
+
+def test_val_loss_none_reads_nan_and_numpy_integers_are_accepted():
+    np = pytest.importorskip("numpy")
+    m = new()
+    m.losses(0.3, None)
+    assert math.isnan(m.sample("forgetful_estimator_val_loss"))
+    m.trajectories_written(np.int64(3), np.int64(600))
+    m.store_composition({np.int64(1): np.int64(3)})
+    assert m.sample("forgetful_env_steps_total") == 600
+    assert m.sample("forgetful_store_trajectories", {"origin_round": 1}) == 3
+
+
+def test_phase_context_manager_observes_even_when_the_block_raises():
+    m = new()
+    with pytest.raises(RuntimeError):
+        with m.phase("train"):
+            time.sleep(0.02)
+            raise RuntimeError("boom")
+    assert m.sample("forgetful_phase_duration_seconds_count", {"phase": "train"}) == 1
+    assert m.sample("forgetful_phase_duration_seconds_sum", {"phase": "train"}) >= 0.02
+
+
+@pytest.mark.parametrize("call, fragment", [
+    (lambda m: m.observe_phase("shuffle", 1.0), "shuffle"),
+    (lambda m: m.phase("shuffle").__enter__(), "collect, train, publish, delete, evaluate"),
+    (lambda m: m.trajectories_written(-1, 10), "-1"),
+    (lambda m: m.trajectories_written(1.5, 10), "1.5"),
+    (lambda m: m.trajectories_deleted(-2), "-2"),
+    (lambda m: m.policy_lag([0, -1]), "-1"),
+    (lambda m: m.observe_phase("train", -0.1), "-0.1"),
+    (lambda m: m.rollout_throughput(float("nan")), "nan"),
+    (lambda m: m.store_composition({1: -3}), "-3"),
+])
+def test_bad_values_raise_forgetful_error_naming_them(call, fragment):
+    with pytest.raises(ForgetfulError, match=fragment.replace(".", r"\.")):
+        call(new())
+
+
+def test_weights_version_never_goes_backwards():
+    m = new()
+    m.weights_version(2)
+    m.weights_version(2)
+    with pytest.raises(ForgetfulError, match="backwards: 1 after 2"):
+        m.weights_version(1)
+    assert m.sample("forgetful_weights_version") == 2
+
+
+def test_empty_labels_are_refused():
+    with pytest.raises(ForgetfulError, match="run_id"):
+        RunMetrics("", "pendulum", "mlp-narrow", "random")
+
+
+def test_policy_lag_definition():
+    assert policy_lag_of(1, 0) == 0        # round 1 acts without an estimator (version 0)
+    assert policy_lag_of(5, 4) == 0        # fresh weights
+    assert policy_lag_of(5, 2) == 2        # two rounds stale
+
+
+def test_private_registries_do_not_collide_and_global_registry_untouched():
+    a, b = new("run-a"), new("run-b")
+    a.trajectories_written(5, 100)
+    assert b.sample("forgetful_trajectories_written_total") == 0
+    assert a.sample("forgetful_trajectories_written_total") == 5
+    same_id = new("run-a")  # even the same run id in one process is a separate registry
+    assert same_id.sample("forgetful_trajectories_written_total") == 0
+    assert b"forgetful_" not in generate_latest(REGISTRY)
+
+
+def test_every_series_carries_the_constant_labels_and_only_low_cardinality_extras():
+    m = new()
+    exercise(m)
+    seen = 0
+    for fam in text_string_to_metric_families(m.exposition().decode()):
+        assert fam.name.startswith("forgetful_"), fam.name
+        for smp in fam.samples:
+            seen += 1
+            assert {k: smp.labels[k] for k in BASE_LABELS} == BASE, smp
+            assert set(smp.labels) - set(BASE_LABELS) <= ALLOWED_EXTRA_LABELS, smp
+    assert seen > 50
+
+
+def _promtool() -> str:
+    path = shutil.which("promtool") or ("/usr/bin/promtool" if os.path.exists("/usr/bin/promtool") else None)
+    if path is None:
+        if IN_CI:
+            pytest.fail("promtool is missing in CI (install Debian's prometheus package)")
+        pytest.skip("promtool not installed (Debian package prometheus)")
+    return path
+
+
+def test_promtool_check_metrics_passes_on_the_exposition():
+    m = new()
+    exercise(m)
+    r = subprocess.run([_promtool(), "check", "metrics"], input=m.exposition(), capture_output=True,
+                       timeout=30)
+    assert r.returncode == 0, (r.stdout + r.stderr).decode()
+    # promtool prints lint findings even when it exits 0 on some versions: require none.
+    assert not (r.stdout + r.stderr).strip(), (r.stdout + r.stderr).decode()
+
+
+def _listen_addrs(port: int) -> set[str]:
+    return {c.laddr.ip for c in psutil.net_connections("tcp")
+            if c.status == psutil.CONN_LISTEN and c.laddr and c.laddr.port == port}
+
+
+def test_serve_on_a_free_port_binds_loopback_and_stops(monkeypatch):
+    monkeypatch.delenv("FORGETFUL_METRICS_ADDR", raising=False)
+    m = new()
+    m.round_started(4)
+    port = m.serve(0)
+    try:
+        assert port > 0 and m.port == port
+        assert _listen_addrs(port) == {"127.0.0.1"}
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as r:
+            body = r.read().decode()
+        fams = {f.name: f for f in text_string_to_metric_families(body)}
+        assert fams["forgetful_round"].samples[0].value == 4
+        with pytest.raises(ForgetfulError, match="already served"):
+            m.serve(0)
+    finally:
+        m.stop()
+    m.stop()  # idempotent
+    with pytest.raises(OSError):
+        urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=2)
+    assert m.sample("forgetful_round") == 4  # values outlive the server
+
+
+def test_serve_address_from_environment(monkeypatch):
+    monkeypatch.setenv("FORGETFUL_METRICS_ADDR", "0.0.0.0")
+    with new() as m:
+        port = m.serve(0)
+        assert _listen_addrs(port) == {"0.0.0.0"}
+
+
+def test_serve_on_a_busy_port_is_a_clear_error():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        busy = s.getsockname()[1]
+        with pytest.raises(ForgetfulError, match=f"127.0.0.1:{busy}.*--metrics-port"):
+            new().serve(busy)
+    with pytest.raises(ForgetfulError, match="70000"):
+        new().serve(70000)

@@ -1,0 +1,160 @@
+"""Universal policies: the augmented observation, tiny end-to-end training, artifacts, loading."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from forgetful.envs import get_spec
+from forgetful.errors import ForgetfulError
+from forgetful.evaluate import (evaluate_protocol, robustness_gap, true_context_factory)
+from forgetful.policy import (PolicyConfig, UniversalPolicy, augment, shipped_policy_dir, train_policy)
+
+FORGETFUL = str(Path(sys.executable).with_name("forgetful"))
+TINY_EVAL = ["--eval-episodes", "2", "--eval-sets", "2", "--eval-set-size", "4", "--eval-max-steps", "50"]
+
+
+def test_augment_puts_context_first():
+    s = np.arange(6, dtype=np.float32).reshape(2, 3)
+    c = np.array([[1.0, 2.0], [3.0, 4.0]])
+    out = augment(s, c)
+    assert out.dtype == np.float32 and out.shape == (2, 5)
+    np.testing.assert_array_equal(out[:, :2], c)
+    np.testing.assert_array_equal(out[:, 2:], s)
+    with pytest.raises(ForgetfulError, match="same N"):
+        augment(s, c[:1])
+
+
+@pytest.fixture(scope="module")
+def tiny_pendulum(tmp_path_factory) -> Path:
+    """`forgetful train-policy` end to end through the CLI with a tiny budget."""
+    out = tmp_path_factory.mktemp("pol") / "pendulum"
+    cmd = [FORGETFUL, "train-policy", "--env", "pendulum", "--features", "g,l",
+           "--steps", "400", "--seed", "3", "--out", str(out), "--hp", '{"learning_starts": 100}',
+           "--checkpoint-every", "200", *TINY_EVAL]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["out"] == str(out) and summary["j_star"] < 0
+    return out
+
+
+
+
+def test_tiny_train_writes_complete_artifact(tiny_pendulum):
+    d = tiny_pendulum
+    names = {p.name for p in d.iterdir()}
+    assert {"policy.safetensors", "manifest.json", "train_contexts.json", "eval_contexts.json",
+            "j_star.json"} <= names
+    assert not any(n.endswith((".zip", ".pkl", ".pt")) for n in names)  # nothing pickled
+    m = json.loads((d / "manifest.json").read_text())
+    assert m["env"] == "pendulum" and m["features"] == ["g", "l"] and m["algorithm"] == "ddpg"
+    assert m["policy_kwargs"] == {"net_arch": [400, 300], "activation": "relu"}
+    assert m["hyperparameters"]["learning_starts"] == 100 and m["hyperparameters"]["gamma"] == 0.98
+    assert m["steps"] >= 400 and m["seed"] == 3 and "train-policy" in m["command"]
+    assert m["versions"]["stable-baselines3"] and m["versions"]["torch"].startswith("2.13")
+    assert m["observation"]["state_dim"] == 3 and m["observation"]["context_dim"] == 2
+    from safetensors.torch import load_file
+
+    keys = load_file(str(d / "policy.safetensors")).keys()
+    assert keys and all(k.startswith("actor.") for k in keys)
+    assert (d / "policy.safetensors").stat().st_size < 5_000_000
+
+
+def test_loaded_policy_acts_and_reproduces_j_star(tiny_pendulum):
+    pol = UniversalPolicy.load(tiny_pendulum)
+    assert pol.env == "pendulum" and pol.features == ("g", "l") and not pol.discrete
+    sets = pol.eval_sets()
+    assert len(sets) == 2 and len(sets[0]) == 4 and pol.j_star().shape == (2, 4)
+    assert len(pol.train_contexts()) == 300
+    s = np.zeros((5, 3), np.float32)
+    c = np.ones((5, 2), np.float32)
+    a = pol.act(s, c)
+    assert a.shape == (5, 1) and a.dtype == np.float32 and np.all(np.abs(a) <= 2.0)
+    s1 = pol.act(s, c, deterministic=False, rng=np.random.default_rng(1))
+    s2 = pol.act(s, c, deterministic=False, rng=np.random.default_rng(1))
+    np.testing.assert_array_equal(s1, s2)
+    assert not np.allclose(s1, a)
+    with pytest.raises(ForgetfulError, match="rng"):
+        pol.act(s, c, deterministic=False)
+    # UP-true through the protocol gives back the stored J* exactly: a zero gap.
+    res = evaluate_protocol(pol, true_context_factory(get_spec("pendulum"), pol.features), episodes=2, seed=0)
+    np.testing.assert_allclose(res["j_pi"], pol.j_star(), rtol=1e-6)
+    assert res["robustness_gap"]["mean"] == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(ForgetfulError, match="episodes=2"):
+        evaluate_protocol(pol, true_context_factory(get_spec("pendulum"), pol.features), episodes=3)
+
+
+def test_load_refuses_bad_folders(tmp_path, tiny_pendulum):
+    with pytest.raises(ForgetfulError, match="manifest.json is missing"):
+        UniversalPolicy.load(tmp_path)
+    (tmp_path / "manifest.json").write_text("{not json")
+    with pytest.raises(ForgetfulError, match="not valid JSON"):
+        UniversalPolicy.load(tmp_path)
+    m = json.loads((tiny_pendulum / "manifest.json").read_text())
+    (tmp_path / "manifest.json").write_text(json.dumps({**m, "format": "other/9"}))
+    with pytest.raises(ForgetfulError, match="format"):
+        UniversalPolicy.load(tmp_path)
+    del m["algorithm"]
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ForgetfulError, match="algorithm"):
+        UniversalPolicy.load(tmp_path)
+
+
+def test_train_policy_refuses_bad_input(tmp_path):
+    with pytest.raises(ForgetfulError, match="unknown environment 'nope'"):
+        train_policy(PolicyConfig("nope", "g", tmp_path / "x"))
+    with pytest.raises(ForgetfulError, match="unknown feature 'zz'"):
+        train_policy(PolicyConfig("pendulum", "zz", tmp_path / "x"))
+    with pytest.raises(ForgetfulError, match="needs discrete"):
+        train_policy(PolicyConfig("pendulum", "g", tmp_path / "x", algo="dqn", steps=10))
+    with pytest.raises(ForgetfulError, match="unknown algorithm 'a2c'"):
+        train_policy(PolicyConfig("pendulum", "g", tmp_path / "x", algo="a2c"))
+    with pytest.raises(ForgetfulError, match="'bogus' is not a setting of ppo"):
+        train_policy(PolicyConfig("acrobot", "LINK_MASS_1", tmp_path / "x", steps=10, overrides={"bogus": 1}))
+
+
+def test_cli_error_is_one_line():
+    r = subprocess.run([FORGETFUL, "train-policy", "--env", "nope", "--features", "g", "--out", "/tmp/never"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith("error: unknown environment 'nope'") and "Traceback" not in r.stderr
+
+
+def test_shipped_policy_dir_error_names_env_and_features():
+    with pytest.raises(ForgetfulError, match="'acrobot' with features 'LINK_MASS_1'.*shipped:"):
+        shipped_policy_dir("acrobot", "LINK_MASS_1")
+
+
+def test_tiny_train_discrete_ppo_and_dqn(tmp_path):
+    for env, feats, algo in (("acrobot", ("LINK_MASS_1", "LINK_LENGTH_1"), "ppo"),
+                             ("mountaincar", ("gravity", "force"), "dqn")):
+        out = train_policy(PolicyConfig(env, feats, tmp_path / env, algo=algo, steps=256, progress=False,
+                                        overrides={"n_envs": 2} if algo == "ppo" else {"learning_starts": 64},
+                                        eval_episodes=1, n_eval_sets=1, eval_set_size=3, eval_max_steps=20))
+        pol = UniversalPolicy.load(out)
+        a = pol.act(np.zeros((4, pol.state_dim), np.float32), np.ones((4, 2), np.float32))
+        assert pol.discrete and a.dtype == np.int64 and a.shape == (4,)
+        b = pol.act(np.zeros((64, pol.state_dim), np.float32), np.ones((64, 2), np.float32),
+                    deterministic=False, rng=np.random.default_rng(0))
+        assert set(np.unique(b)) <= set(range(pol.action_space.n))
+        assert pol.j_star().shape == (1, 3)
+
+
+def test_tiny_train_mujoco_sac(tmp_path):
+    pytest.importorskip("mujoco")
+    out = train_policy(PolicyConfig("halfcheetah", ("mass_torso", "friction"), tmp_path / "hc", steps=300,
+                                    progress=False, eval_episodes=1, n_eval_sets=1, eval_set_size=2,
+                                    eval_max_steps=20, checkpoint_contexts=2, checkpoint_every=150))
+    pol = UniversalPolicy.load(out)
+    assert pol.manifest["algorithm"] == "sac" and pol.manifest["hyperparameters"]["learning_starts"] == 150
+    a = pol.act(np.zeros((3, pol.state_dim), np.float32), np.ones((3, 2), np.float32))
+    assert a.shape == (3, 6) and np.all(np.abs(a) <= 1.0)
+    assert robustness_gap(pol.j_star(), pol.j_star())["mean"] == 0.0

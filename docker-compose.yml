@@ -35,15 +35,15 @@ services:
     image: redis:7.2
     user: redis
     # The password goes to redis-server on stdin (`-` = read more config from stdin), so it is in
-    # no file and no process argument list.
+    # no file and no process argument list. `exec` with a here-document (not a pipe) makes
+    # redis-server PID 1, so `docker compose stop` reaches it and it shuts down cleanly (AOF flushed).
     command:
       - sh
       - -c
-      - >-
-        printf 'requirepass "%s"\n' "$$REDIS_PASSWORD" |
-        exec redis-server /usr/local/etc/redis/redis.conf
-        --appendfsync "${REDIS_APPENDFSYNC:-everysec}"
-        --maxmemory "${REDIS_MAXMEMORY:-2gb}" -
+      - |
+        exec redis-server /usr/local/etc/redis/redis.conf --appendfsync "${REDIS_APPENDFSYNC:-everysec}" --maxmemory "${REDIS_MAXMEMORY:-2gb}" - <<EOF
+        requirepass "$$REDIS_PASSWORD"
+        EOF
     environment:
       REDIS_PASSWORD: ${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}
       REDISCLI_AUTH: ${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}

@@ -3,6 +3,7 @@ machine allows (no Docker engine here: promtool, a real Prometheus and a real Re
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import re
@@ -335,24 +336,47 @@ def test_redis_is_durable_and_never_evicts(compose):
     assert directives["maxmemory-policy"] == "noeviction"
     cmd = _cmd(redis)
     assert '--appendfsync "${REDIS_APPENDFSYNC:-everysec}"' in cmd
-    assert "--maxmemory" in cmd and cmd.rstrip().endswith("-")
+    assert '--maxmemory "${REDIS_MAXMEMORY:-2gb}" - <<EOF' in cmd  # "-": more config on stdin
 
 
-def test_redis_config_runs_on_a_real_server(tmp_path):
-    """deploy/redis/redis.conf plus the compose trick (password on stdin) on redis-server 7."""
+def _interpolate(text: str, env: dict[str, str]) -> str:
+    """Compose's variable interpolation, enough for this file: $$, ${V}, ${V:-d}, ${V:?e}."""
+    def sub(m: re.Match) -> str:
+        if m.group(0) == "$$":
+            return "$"
+        name, op, arg = m.group(1), m.group(2), m.group(3)
+        val = env.get(name, "")
+        if op == ":?" and not val:
+            raise AssertionError(f"compose would refuse: {name} unset ({arg})")
+        return val if val or op != ":-" else arg
+
+    return re.sub(r"\$\$|\$\{(\w+)(?:(:[-?])([^}]*))?\}", sub, text)
+
+
+def test_compose_redis_command_runs_a_real_server(compose, tmp_path):
+    """The compose service's own command (interpolated as compose would, with the config path and
+    listener moved to this machine) on redis-server 7: redis-server is the process compose stops,
+    the password works and is required, AOF is on, a full store refuses writes, nothing is evicted."""
     server = shutil.which("redis-server") or "/usr/bin/redis-server"
     if not os.path.exists(server):
         pytest.skip("redis-server not installed")
     redis = pytest.importorskip("redis")
-    port, password = _free_port(), "test-" + os.urandom(8).hex()
-    proc = subprocess.Popen(
-        [server, str(DEPLOY / "redis" / "redis.conf"), "--port", str(port), "--bind", "127.0.0.1",
-         "--dir", str(tmp_path), "--maxmemory", "2mb", "--appendfsync", "always", "-"],
-        stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
-        start_new_session=True)
+    from redis.backoff import NoBackoff
+    from redis.retry import Retry
+
+    svc = _services(compose)["redis"]
+    assert svc["command"][:2] == ["sh", "-c"]
+    port, password = _free_port(), os.urandom(16).hex()
+    script = _interpolate(svc["command"][2], {"REDIS_PASSWORD": password, "REDIS_APPENDFSYNC": "always"})
+    assert password not in script  # only the shell expands it, at run time
+    script = script.replace("/usr/local/etc/redis/redis.conf",
+                            f"{DEPLOY / 'redis' / 'redis.conf'} --port {port} --bind 127.0.0.1 "
+                            f"--dir {tmp_path} --logfile {tmp_path / 'redis.log'}")
+    script = script.replace("--maxmemory \"2gb\"", "--maxmemory 2mb")
+    env = {**os.environ, "REDIS_PASSWORD": password, "PATH": f"{Path(server).parent}:{os.environ['PATH']}"}
+    proc = subprocess.Popen(["sh", "-c", script], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.STDOUT, start_new_session=True)
     try:
-        proc.stdin.write(f'requirepass "{password}"\n'.encode())
-        proc.stdin.close()
         client = redis.Redis(port=port, password=password, socket_timeout=5)
         deadline = time.monotonic() + 10
         while True:
@@ -363,15 +387,14 @@ def test_redis_config_runs_on_a_real_server(tmp_path):
                 if time.monotonic() > deadline or proc.poll() is not None:
                     raise
                 time.sleep(0.1)
-        from redis.backoff import NoBackoff
-        from redis.retry import Retry
-
+        # `exec`: the process compose would signal is redis-server itself, not a shell.
+        assert "redis-server" in Path(f"/proc/{proc.pid}/cmdline").read_bytes().decode()
+        assert password.encode() not in Path(f"/proc/{proc.pid}/cmdline").read_bytes()
         with pytest.raises(redis.AuthenticationError):  # no retries: refusal is the answer
             redis.Redis(port=port, socket_timeout=5, retry=Retry(NoBackoff(), 0)).set("k", "v")
         cfg = client.config_get("*")
         assert cfg["appendonly"] == "yes" and cfg["maxmemory-policy"] == "noeviction"
-        assert cfg["appendfsync"] == "always"
-        # Full store: writes fail loudly, and what was written stays.
+        assert cfg["appendfsync"] == "always" and cfg["maxmemory"] == str(2 * 2**20)
         payload = b"x" * 100_000
         written = 0
         with pytest.raises(redis.ResponseError, match="maxmemory"):
@@ -380,9 +403,13 @@ def test_redis_config_runs_on_a_real_server(tmp_path):
                 written += 1
         assert written > 0 and all(client.exists(f"t:{i}") for i in range(written))
         assert client.info("stats")["evicted_keys"] == 0
-    finally:
         proc.terminate()
-        proc.wait(timeout=10)
+        assert proc.wait(timeout=20) == 0
+        assert "ready to exit" in (tmp_path / "redis.log").read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
 
 
 # -- image ----------------------------------------------------------------------------------------
@@ -503,6 +530,34 @@ def test_real_prometheus_scrapes_a_run_endpoint(prometheus_factory):
         prom.wait_for('forgetful:store_trajectories:sum{run_id="prom-test"} == 18')
     finally:
         m.stop()
+
+
+# -- Ray cluster config ----------------------------------------------------------------------------
+
+def test_ray_cluster_config_is_valid_for_ray_up():
+    pytest.importorskip("ray")
+    from ray.autoscaler._private.util import prepare_config, validate_config
+
+    cfg = yaml.safe_load((DEPLOY / "ray" / "cluster.yaml").read_text())
+    validate_config(prepare_config(copy.deepcopy(cfg)))  # Ray's own schema and checks, defaults filled
+    head = " ".join(cfg["head_start_ray_commands"])
+    assert "--dashboard-host=127.0.0.1" in head, "outside compose the dashboard binds to localhost"
+    assert cfg["auth_mode"] == "token"
+    assert any(o.startswith("--shm-size=") for o in cfg["docker"]["run_options"])
+
+
+def test_submit_script_arguments():
+    sys.path.insert(0, str(DEPLOY / "ray"))
+    import submit_job
+
+    a = submit_job.parse_args(["--address", "http://h:8265", "--env", "A=1", "--exclude", "data",
+                               "--", "forgetful", "run", "--rounds", "2"])
+    assert a.entrypoint == ["forgetful", "run", "--rounds", "2"]
+    env = submit_job.runtime_env(a)
+    assert env["working_dir"] == "." and env["env_vars"] == {"A": "1"}
+    assert {".venv", ".git", "data"} <= set(env["excludes"])
+    with pytest.raises(SystemExit):
+        submit_job.parse_args(["--address", "http://h:8265"])
 
 
 if __name__ == "__main__":

@@ -99,6 +99,8 @@ def test_store_composition_zeroes_vanished_rounds():
     assert m.sample("forgetful_store_trajectories", {"origin_round": 1}) == 0
     assert m.sample("forgetful_store_trajectories", {"origin_round": 2}) == 7
     assert m.sample("forgetful_store_trajectories", {"origin_round": 3}) == 10
+    m.store_composition({"3": 4})  # keys after a JSON round trip
+    assert m.sample("forgetful_store_trajectories", {"origin_round": 3}) == 4
     m.store_composition({})
     assert all(m.sample("forgetful_store_trajectories", {"origin_round": k}) == 0 for k in (1, 2, 3))
 
@@ -134,6 +136,7 @@ def test_phase_context_manager_observes_even_when_the_block_raises():
     (lambda m: m.observe_phase("train", -0.1), "-0.1"),
     (lambda m: m.rollout_throughput(float("nan")), "nan"),
     (lambda m: m.store_composition({1: -3}), "-3"),
+    (lambda m: m.store_composition({"one": 3}), "one"),
 ])
 def test_bad_values_raise_forgetful_error_naming_them(call, fragment):
     with pytest.raises(ForgetfulError, match=fragment.replace(".", r"\.")):

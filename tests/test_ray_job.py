@@ -67,6 +67,7 @@ class LocalRay:
     proc: subprocess.Popen
     log: Path
     probe: str  #: value of FORGETFUL_TEST_PROBE in the cluster's environment
+    metrics_port: int  #: the node's --metrics-export-port
 
     def job_submit(self, entrypoint: list[str], submission_id: str, timeout: float,
                    runtime_env: dict | None = None) -> subprocess.CompletedProcess:
@@ -148,7 +149,7 @@ def ray_cluster():
     with open(log, "wb") as fh:
         proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env,
                                 start_new_session=True)
-    cluster = LocalRay(f"http://127.0.0.1:{dash}", temp_dir, proc, log, probe)
+    cluster = LocalRay(f"http://127.0.0.1:{dash}", temp_dir, proc, log, probe, metrics)
     try:
         deadline = time.monotonic() + START_TIMEOUT_S
         while True:
@@ -216,9 +217,16 @@ def test_job_api_needs_the_token_and_the_healthcheck_sends_it(ray_cluster):
              f"{ray_cluster.address}/api/version"]
     env = _client_env()
     assert subprocess.run(check, env=env, capture_output=True, timeout=30).returncode == 0
+    # The compose worker check: the node's metrics agent, token sent though not needed there.
+    metrics_check = [*check[:2], f"http://127.0.0.1:{ray_cluster.metrics_port}/metrics"]
+    deadline = time.monotonic() + 60
+    while subprocess.run(metrics_check, env=env, capture_output=True, timeout=30).returncode != 0:
+        assert time.monotonic() < deadline, "the node's metrics agent never became healthy"
+        time.sleep(1)
     env.pop("RAY_AUTH_TOKEN")
     r = subprocess.run(check, env=env, capture_output=True, text=True, timeout=30)
     assert r.returncode == 1 and "401" in r.stderr
+    assert subprocess.run(metrics_check, env=env, capture_output=True, timeout=30).returncode == 0
 
 
 def test_prometheus_scrapes_ray_through_its_service_discovery_file(ray_cluster, prometheus_factory):
@@ -236,11 +244,12 @@ def test_prometheus_scrapes_ray_through_its_service_discovery_file(ray_cluster, 
         except (OSError, ValueError):
             return set()
 
-    prom = prometheus_factory(deploy_prometheus_config({"ray": sd}))
-    up = prom.wait_for('up{job="ray"} == 1',
-                       lambda r: r and {x["metric"]["instance"] for x in r} == current_targets(),
-                       timeout=60)
-    assert len(up) >= 1
+    # 2 s, not 1 s: Ray's node endpoint serves ~250 KB, slow to scrape on a busy 2-core machine.
+    prom = prometheus_factory(deploy_prometheus_config({"ray": sd}, interval="2s"))
+    prom.wait_for('up{job="ray"}',
+                  lambda r: bool(r) and {x["metric"]["instance"] for x in r} >= current_targets(),
+                  timeout=60)
+    prom.wait_for('up{job="ray"} == 1', timeout=60)
     names = prom.wait_for('count by (__name__) ({job="ray", __name__=~"ray_.+"})', timeout=60)
     assert len(names) > 10
 

@@ -46,7 +46,7 @@ def trajectories(draw):
     F = draw(st.integers(0, 3))
     floats = dict(allow_nan=True, allow_infinity=True)
     return Trajectory(
-        run_id=draw(st.text(min_size=1, max_size=20)), round=draw(st.integers(0, 2**40)),
+        run_id=draw(st.text(min_size=1, max_size=20)), round=draw(st.integers(0, 2**31 - 1)),
         actor=draw(st.integers(0, 1000)), episode=draw(st.integers(0, 10**6)),
         weights_version=draw(st.integers(0, 2**62)), env=draw(st.text(min_size=1, max_size=30)),
         features=tuple(draw(st.lists(st.text(max_size=8), min_size=F, max_size=F))),

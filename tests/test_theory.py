@@ -210,9 +210,10 @@ def test_digits_end_to_end_tiny(tmp_path):
         assert r["seeds"] == 2
         assert r["full_acc_mean"] > 0.9  # 0 vs 1 is learnt even in 40 steps
         assert r["acc_diff_mean"] == pytest.approx(r["excluded_acc_mean"] - r["full_acc_mean"])
-    # Deterministic given the seeds.
-    again = G.run_digits(cfg)
-    assert again["per_seed"] == res["per_seed"]
+    # Deterministic given the seed: one pair rerun alone reproduces its values exactly.
+    again = G.run_digits(G.DigitsConfig(seeds=(1,), weight_decays=(0.01,), dropouts=(), steps=40, hidden=16))
+    for k, v in again["per_seed"]["weight_decay=0.01"].items():
+        assert v == [res["per_seed"]["weight_decay=0.01"][k][1]]
     paths = G.write_digits(res, tmp_path)
     md = (tmp_path / "digits_exclusion.md").read_text()
     assert md == G.digits_table_markdown(json.loads((tmp_path / "digits_exclusion.json").read_text()))

@@ -66,8 +66,9 @@ def policy_lag_of(round: int, weights_version: int) -> int:  # noqa: A002 - the 
 class RunMetrics:
     """Metrics of one run, served over HTTP for Prometheus and readable back in tests.
 
-    Thread-safe: `prometheus_client` metrics lock internally, and the one piece of local state
-    (which origin rounds were ever exported) is guarded by a lock.
+    Thread-safe: `prometheus_client` metrics lock internally, and the local state (origin rounds
+    ever exported, last weights version) is guarded by a lock. Pass ``registry`` only to collect
+    into a registry of your own; two instances cannot share one (their series would clash).
     """
 
     def __init__(self, run_id: str, env: str, estimator: str, strategy: str,
@@ -214,13 +215,15 @@ class RunMetrics:
         self._corrupt.labels(**self._base).inc(_nonneg("corrupt entries", n))
 
     def store_composition(self, by_origin_round: Mapping[int, int]) -> None:
-        """Set the store's holdings by origin round; rounds exported before and now absent read 0.
+        """Set the store's holdings by origin round (keys: ints or decimal strings); rounds exported
+        before and now absent read 0.
 
         Keeping vanished rounds at 0 (rather than dropping the series) lets a panel show a round
         being deleted down to nothing instead of a line that just stops.
         """
-        clean = {_nonneg("origin round", k): _nonneg("trajectory count", v)
-                 for k, v in by_origin_round.items()}
+        # Keys may arrive as decimal strings after a JSON round trip ({"1": 10}).
+        clean = {_nonneg("origin round", int(k) if isinstance(k, str) and k.isdigit() else k):
+                 _nonneg("trajectory count", v) for k, v in by_origin_round.items()}
         with self._lock:
             self._origin_rounds |= clean.keys()
             for k in sorted(self._origin_rounds):

@@ -45,7 +45,7 @@ class TrainConfig:
 
     @staticmethod
     def for_arch(arch: str, **overrides) -> "TrainConfig":
-        base = (dict(batch_size=16, max_epochs=20, min_epochs=5, patience=3) if arch in ("lstm", "gru")
+        base = (dict(batch_size=4, max_epochs=20, min_epochs=5, patience=3) if arch in ("lstm", "gru")
                 else dict(batch_size=64, max_epochs=10, min_epochs=2, patience=3))
         base.update(overrides)
         return TrainConfig(**base)
@@ -176,7 +176,7 @@ def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val
                 loss.backward()
                 opt.step()
                 w = int(m.sum())
-                tot += float(loss) * w
+                tot += loss.item() * w
                 cnt += w
         else:
             perm = torch.randperm(X.shape[0], generator=gen)

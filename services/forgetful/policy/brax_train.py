@@ -34,12 +34,12 @@ BRAX_PPO = {
     "brax-ant": dict(num_timesteps=50_000_000, num_evals=10, reward_scaling=10.0, episode_length=1000,
                      normalize_observations=True, action_repeat=1, unroll_length=5, num_minibatches=32,
                      num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4, entropy_cost=1e-2,
-                     num_envs=4096, batch_size=2048, num_eval_envs=128),
+                     num_envs=4096, batch_size=2048, num_eval_envs=128, run_evals=True),
     "brax-halfcheetah": dict(num_timesteps=50_000_000, num_evals=20, reward_scaling=1.0, episode_length=1000,
                              normalize_observations=True, action_repeat=1, unroll_length=20,
                              num_minibatches=32, num_updates_per_batch=8, discounting=0.95,
                              learning_rate=3e-4, entropy_cost=1e-3, num_envs=2048, batch_size=512,
-                             num_eval_envs=128),
+                             num_eval_envs=128, run_evals=True),
 }
 NETWORK = {"policy_hidden_layer_sizes": [32, 32, 32, 32], "value_hidden_layer_sizes": [256, 256, 256, 256, 256],
            "activation": "swish", "distribution_type": "tanh_normal"}
@@ -245,6 +245,8 @@ def unflatten_params(template: Any, flat: dict[str, np.ndarray], prefix: str = "
         if name not in flat:
             raise ForgetfulError(f"policy.safetensors lacks parameter {name!r}")
         a = flat[name]
+        if tuple(a.shape) != tuple(np.shape(leaf)) and a.size == np.size(leaf) and a.ndim == np.ndim(leaf) + 1:
+            a = a.reshape(np.shape(leaf))  # a leftover per-device axis of 1 (pmap output)
         if tuple(a.shape) != tuple(np.shape(leaf)):
             raise ForgetfulError(f"parameter {name!r} has shape {a.shape}, the network needs {np.shape(leaf)}")
         return jnp.asarray(a, dtype=getattr(leaf, "dtype", None))
@@ -255,12 +257,11 @@ def unflatten_params(template: Any, flat: dict[str, np.ndarray], prefix: str = "
 def _templates(obs_size: int, act_size: int, net: dict[str, Any], normalize: bool):
     import jax
     import jax.numpy as jnp
-    from brax.training import types
-    from brax.training.acme import running_statistics
+    from brax.training.acme import running_statistics, specs
 
     nets = _networks(obs_size, act_size, net, normalize)
     policy = nets.policy_network.init(jax.random.PRNGKey(0))
-    norm = running_statistics.init_state(types.Array((obs_size,), jnp.dtype("float32")))
+    norm = running_statistics.init_state(specs.Array((obs_size,), jnp.dtype("float32")))
     return nets, norm, policy
 
 
@@ -370,6 +371,10 @@ def train_brax(cfg, env: str, feats: tuple[str, ...], algo: str, steps: int, tra
     bar.close()
     chosen = best["params"] if best["params"] is not None else params
     flat = {**flatten_params(chosen[0], "normalizer/"), **flatten_params(chosen[1], "policy/")}
+    # Store exactly the shapes a rebuilt network has (no per-device axes left by the trainer).
+    _, norm_t, pol_t = _templates(len(feats) + state_dim, act_dim, net_cfg, bool(hp["normalize_observations"]))
+    flat = {**flatten_params(unflatten_params(norm_t, flat, "normalizer/"), "normalizer/"),
+            **flatten_params(unflatten_params(pol_t, flat, "policy/"), "policy/")}
     save_file(flat, str(out / "policy.safetensors"), metadata={"format": "forgetful-policy/1", "algorithm": algo})
     (out / "policy.safetensors").chmod(0o644)
     aug_low = np.full(len(feats) + state_dim, -np.inf, np.float32)

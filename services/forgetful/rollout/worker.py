@@ -129,6 +129,10 @@ class RolloutWorker:
         self.max_len = int(self.venv.envs[0].spec.max_episode_steps or 1000) \
             if hasattr(self.venv, "envs") else int(self.venv.max_episode_steps)
 
+    def ready(self) -> int:
+        """Returns once the worker is constructed (policy loaded, store connected)."""
+        return self.cfg.actor
+
     # -- weights ---------------------------------------------------------------------------------
     def apply_weights(self, version: int, manifest: bytes, blob: bytes) -> bool:
         """Load weights ``version`` if it is newer than the held one; refuse a version going back."""

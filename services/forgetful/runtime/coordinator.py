@@ -184,6 +184,7 @@ class Run:
             learner = RemoteLearner.remote(LearnerConfig(run_id=cfg.run_id, seed=cfg.seed, deletion=deletion,
                                                          train=tcfg), ident, redis_url)
             self.workers, self.learner = workers, learner
+            ray.get([w.ready.remote() for w in workers])  # start-up is not collection time
             shares = split_budget(cfg.samples_per_round, cfg.actors)
             table = WeightsTable(store)
             collect_s = collect_steps = 0.0
@@ -324,7 +325,7 @@ def evaluate_run(policy, cfg: RunConfig, table, ident) -> dict:
     load_weights(manifest, blob, ident, model)
     sets = policy.eval_sets()
     data = policy.j_star_data()
-    m = cfg.eval_contexts_per_set or min(len(s) for s in sets)
+    m = min([len(s) for s in sets] + ([cfg.eval_contexts_per_set] if cfg.eval_contexts_per_set else []))
     same = int(data["episodes"]) == cfg.eval_episodes and int(data["seed"]) == cfg.eval_seed
     max_steps = data.get("max_steps")
     js, jp, jd, ctxs = [], [], [], []

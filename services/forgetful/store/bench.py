@@ -125,6 +125,8 @@ def run_store_bench(quick: bool = False, url: str | None = None, reps: int = 3) 
             "stale_delete_half_of_remaining_seconds": deletion["stale_half_of_remaining"][0],
             "stale_delete_half_of_remaining_count": deletion["stale_half_of_remaining"][1],
             "delete_population": label,
+            "delete_microseconds_per_deleted_trajectory": 1e6 * deletion["half"][0] / max(1, deletion["half"][1]),
+            "load_average_1min": os.getloadavg()[0],
         }
     finally:
         if embedded is not None:

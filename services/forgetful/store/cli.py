@@ -49,11 +49,13 @@ def stats_cmd(
     con.print(f"{out['server']}: redis {out['redis_version']}, used memory {out['used_memory_bytes']} bytes, "
               f"{len(out['runs'])} run(s)")
     for s in out["runs"]:
-        t = Table("origin round", "trajectories", "steps", "bytes", title=f"run {s['run_id']}")
+        t = Table("origin round", "trajectories", "steps", title=f"run {s['run_id']}")
         for r, d in s["by_origin_round"].items():
-            t.add_row(r, str(d["trajectories"]), str(d["steps"]), str(d["bytes"]))
-        t.add_row("total", str(s["trajectories"]), str(s["steps"]), str(s["memory"]["payload_bytes"]))
+            t.add_row(r, str(d["trajectories"]), str(d["steps"]))
+        t.add_row("total", str(s["trajectories"]), str(s["steps"]))
         con.print(t)
+        con.print(f"memory: about {s['memory']['trajectories_bytes_estimate']} bytes of trajectories, "
+                  f"{s['memory']['index_bytes_estimate']} bytes of index")
         ends = ", ".join(f"r{e['round']} {e['strategy']}({e['alpha']:g}) -{e['deleted']}" for e in s["rounds_ended"])
         con.print(f"deleted so far: {s['deleted_total']}" + (f" ({ends})" if ends else "")
                   + (f"; corrupt entries seen: {s['corrupt_entries_seen']}" if s["corrupt_entries_seen"] else ""))

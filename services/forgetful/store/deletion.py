@@ -4,7 +4,8 @@ A :class:`Deletion` is declared once per run and handed to the store; the store 
 round boundary inside one Lua script (see ``redis_store.py``). The choice of *which* trajectories go
 is a pure function of (the set of stored ids with their origin rounds, run seed, round, strategy):
 
-- ids are ordered canonically by (origin round, id) - the order of the store's sorted-set index;
+- ids are ordered canonically by (origin round, steps T, id bytewise) - the order of the store's
+  sorted-set index, whose score is ``round * 2**21 + T``;
 - ``k = floor((1 - alpha) * N + 1/2)`` trajectories are deleted: an exact count, not a coin per
   trajectory, so every round keeps the same fraction and a run is comparable across seeds;
 - ``random``: k positions drawn uniformly without replacement (Floyd's algorithm) from 0..N-1;
@@ -32,7 +33,9 @@ _M32 = 0xFFFFFFFF
 
 
 def _check_alpha(alpha: object) -> float:
-    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)):
+    if isinstance(alpha, bool):
+        raise ForgetfulError(f"alpha {alpha!r} is not a number; it must be in (0, 1]")
+    if not isinstance(alpha, (int, float)):
         try:
             alpha = float(alpha)  # type: ignore[arg-type]
         except (TypeError, ValueError):
@@ -121,7 +124,7 @@ class RoundDeletion:
     remaining: int
     """Trajectories left right after the boundary (``before - deleted``)."""
     deleted_ids: tuple[str, ...] = field(default=(), repr=False)
-    """The deleted ids in canonical (origin round, id) order."""
+    """The deleted ids in canonical (origin round, steps, id) order."""
 
     def to_dict(self, with_ids: bool = False) -> dict:
         d = {"round": self.round, "strategy": self.strategy, "alpha": self.alpha, "before": self.before,
@@ -175,12 +178,13 @@ def floyd_sample(rng: XorShift128, n: int, k: int) -> list[int]:
     return sorted(chosen)
 
 
-def plan_deletion(members: Iterable[tuple[str, int]], deletion: Deletion, seed: int, round: int) -> list[str]:
-    """The ids a boundary deletes from the stored ``members`` ((id, origin round) pairs).
+def plan_deletion(members: Iterable[tuple[str, int, int]], deletion: Deletion, seed: int, round: int) -> list[str]:
+    """The ids a boundary deletes from the stored ``members`` ((id, origin round, steps) triples).
 
     The specification of the server-side script: same inputs, same ids, in canonical order.
     """
-    order = sorted(((int(r), i) for i, r in members), key=lambda p: (p[0], p[1].encode()))
+    full = sorted(((int(r), int(t), i) for i, r, t in members), key=lambda p: (p[0], p[1], p[2].encode()))
+    order = [(r, i) for r, _, i in full]
     n = len(order)
     k = deletion.delete_count(n)
     if k == 0:

@@ -1,75 +1,75 @@
 """The store's server-side Lua scripts. Every key they touch is passed in KEYS, and all of a run's
-keys share the hash tag ``{run_id}``, so they run unchanged on a single server or a Redis Cluster."""
+keys share the hash tag ``{run_id}``, so they run unchanged on a single server or a Redis Cluster.
 
-# Index the trajectories just written by the same MULTI/EXEC (HSET of their payloads precedes this
+The index is one sorted set whose score packs origin round and length: ``round * 2**21 + steps``
+(exact in a double for rounds below 2**31 and T below 2**21). A boundary therefore learns the
+round and the step count of every trajectory it deletes from the same ZRANGE that finds it, and
+removes exactly two entries per trajectory (index member, payload field) - nothing per-trajectory
+is kept anywhere else.
+"""
+
+# Index the trajectories just written by the same MULTI/EXEC (an HSET of each payload precedes this
 # script in the transaction, so payload and index appear together or not at all).
-# KEYS: idx, traj, steps, bytes, count, tomb, stat.  ARGV: (id, origin round, steps, payload bytes)*
-# Returns {new, refused}: refused = ids deleted at an earlier boundary (their payload is removed
-# again: a deleted trajectory stays deleted, even when a retried writer sends it once more).
+# KEYS: idx, traj, count, stat.  ARGV: (id, origin round, steps, score)* - the score is formatted by
+# Python: Lua would print a number above 1e14 with %.14g and lose digits.
+# Returns {new, refused}. Refused: ids not stored whose origin round has already ended (a late or
+# replayed write from a finished round - it would dodge that round's deletion, and a deleted
+# trajectory would come back); their payload is removed again and they are counted in stat.
 INDEX = r"""
 local n = #ARGV / 4
-local ids, tids = {}, {}
+local ids = {}
 for i = 1, n do ids[i] = ARGV[4 * i - 3] end
--- Batch lookups (ZMSCORE needs Redis >= 6.2): cost per batch, not per trajectory, on the server.
-local tomb = redis.call('HMGET', KEYS[6], unpack(ids))
+local last = tonumber(redis.call('HGET', KEYS[4], 'last_round') or '-1')
+-- One ZMSCORE (Redis >= 6.2) for the batch: server cost per batch, not per trajectory.
 local score = redis.call('ZMSCORE', KEYS[1], unpack(ids))
-local new, refused, seen = 0, 0, {}
-local zadd, steps, bytes, dn, ds, db, old = {}, {}, {}, {}, {}, {}, {}
+local new, seen = 0, {}
+local zadd, upd, late, dn, ds = {}, {}, {}, {}, {}
 for i = 1, n do
-  local id, r, t, b = ids[i], ARGV[4 * i - 2], tonumber(ARGV[4 * i - 1]), tonumber(ARGV[4 * i])
-  if tomb[i] then
-    tids[#tids + 1] = id
-    refused = refused + 1
-  elseif not score[i] and not seen[id] then
-    seen[id] = true
-    zadd[#zadd + 1] = r; zadd[#zadd + 1] = id
-    steps[#steps + 1] = id; steps[#steps + 1] = t
-    bytes[#bytes + 1] = id; bytes[#bytes + 1] = b
-    dn[r] = (dn[r] or 0) + 1; ds[r] = (ds[r] or 0) + t; db[r] = (db[r] or 0) + b
-    new = new + 1
+  local id, r, t, sc = ids[i], ARGV[4 * i - 2], tonumber(ARGV[4 * i - 1]), ARGV[4 * i]
+  if score[i] then
+    -- A rewrite: the payload was replaced; keep the step sums exact if its length changed.
+    local old = tonumber(score[i])
+    if old ~= tonumber(sc) then
+      upd[#upd + 1] = sc; upd[#upd + 1] = id
+      ds[r] = (ds[r] or 0) + tonumber(sc) - old
+    end
+  elseif seen[id] then
+    -- the same id twice in one batch: the later payload won; nothing more to count
+  elseif tonumber(r) <= last then
+    late[#late + 1] = id
   else
-    old[#old + 1] = i  -- a rewrite: payload replaced; sizes checked below
+    seen[id] = true
+    zadd[#zadd + 1] = sc; zadd[#zadd + 1] = id
+    dn[r] = (dn[r] or 0) + 1; ds[r] = (ds[r] or 0) + t
+    new = new + 1
   end
 end
-if #tids > 0 then redis.call('HDEL', KEYS[2], unpack(tids)) end
-if #zadd > 0 then
-  redis.call('ZADD', KEYS[1], 'NX', unpack(zadd))
-  redis.call('HSET', KEYS[3], unpack(steps))
-  redis.call('HSET', KEYS[4], unpack(bytes))
+if #late > 0 then
+  redis.call('HDEL', KEYS[2], unpack(late))
+  redis.call('HINCRBY', KEYS[4], 'refused_late', #late)
 end
-for _, i in ipairs(old) do
-  -- Keep the per-round sums exact if a rewrite changed the trajectory's size.
-  local id, r, t, b = ids[i], ARGV[4 * i - 2], tonumber(ARGV[4 * i - 1]), tonumber(ARGV[4 * i])
-  local ot = tonumber(redis.call('HGET', KEYS[3], id) or t)
-  local ob = tonumber(redis.call('HGET', KEYS[4], id) or b)
-  if ot ~= t then redis.call('HSET', KEYS[3], id, t); ds[r] = (ds[r] or 0) + t - ot end
-  if ob ~= b then redis.call('HSET', KEYS[4], id, b); db[r] = (db[r] or 0) + b - ob end
-end
-for r, v in pairs(ds) do
-  if dn[r] then redis.call('HINCRBY', KEYS[5], 'n:' .. r, dn[r]) end
-  if v ~= 0 then redis.call('HINCRBY', KEYS[5], 's:' .. r, v) end
-end
-for r, v in pairs(db) do
-  if v ~= 0 then redis.call('HINCRBY', KEYS[5], 'b:' .. r, v) end
-end
-if refused > 0 then redis.call('HINCRBY', KEYS[7], 'refused_deleted', refused) end
-return {new, refused}
+if #zadd > 0 then redis.call('ZADD', KEYS[1], 'NX', unpack(zadd)) end
+if #upd > 0 then redis.call('ZADD', KEYS[1], 'XX', unpack(upd)) end
+for r, v in pairs(dn) do redis.call('HINCRBY', KEYS[3], 'n:' .. r, v) end
+for r, v in pairs(ds) do if v ~= 0 then redis.call('HINCRBY', KEYS[3], 's:' .. r, v) end end
+return {new, #late}
 """
 
 # One round boundary, atomically. Mirrors forgetful.store.deletion.plan_deletion exactly.
-# KEYS: idx, traj, steps, bytes, count, tomb, ends, dels, stat, cfg
+# KEYS: idx, traj, count, ends, dels, stat, cfg
 # ARGV: round, strategy, alpha (repr), 1 - alpha (repr), seed words w1..w4, run seed (decimal)
 # Returns {report JSON, newline-joined deleted ids}; a second call for the same round returns the
-# recorded pair and changes nothing.
+# recorded pair and changes nothing. Cost: O(k log N) for k deleted of N stored.
 END_ROUND = r"""
+local SH = 2097152
 local round = ARGV[1]
-local prev = redis.call('HGET', KEYS[7], round)
-if prev then return {prev, redis.call('HGET', KEYS[8], round) or ''} end
-local seed_prev = redis.call('HGET', KEYS[10], 'seed')
+local prev = redis.call('HGET', KEYS[4], round)
+if prev then return {prev, redis.call('HGET', KEYS[5], round) or ''} end
+local seed_prev = redis.call('HGET', KEYS[7], 'seed')
 if seed_prev and seed_prev ~= ARGV[9] then
   return redis.error_reply('ERR run seed ' .. seed_prev .. ' was used for earlier rounds, not ' .. ARGV[9])
 end
-local last = redis.call('HGET', KEYS[9], 'last_round')
+local last = redis.call('HGET', KEYS[6], 'last_round')
 if last and tonumber(round) <= tonumber(last) then
   return redis.error_reply('ERR round ' .. round .. ' cannot end after round ' .. last .. ' ended')
 end
@@ -95,7 +95,7 @@ local function below(m)
   while r >= limit do r = nxt() end
   return r % m
 end
--- Floyd: kk distinct positions of 0..m-1, returned ascending and shifted by off.
+-- Floyd: kk distinct positions of 0..m-1, appended to out ascending and shifted by off.
 local function floyd(m, kk, off, out)
   local chosen, list = {}, {}
   for j = m - kk, m - 1 do
@@ -108,60 +108,64 @@ local function floyd(m, kk, off, out)
   for _, p in ipairs(list) do out[#out + 1] = p + off end
 end
 
-local ids, rounds = {}, {}
+local ids, scores = {}, {}
 if k > 0 then
-  local positions = {}
+  local pos = {}
   if strategy == 'random' then
-    floyd(n, k, 0, positions)
+    floyd(n, k, 0, pos)
   else
+    -- stale: every round older than the k-th oldest member's round goes; that round gives the rest.
     local b = redis.call('ZRANGE', KEYS[1], k - 1, k - 1, 'WITHSCORES')
-    local s = b[2]
-    local m = redis.call('ZCOUNT', KEYS[1], '-inf', '(' .. s)
-    local c = redis.call('ZCOUNT', KEYS[1], s, s)
+    local r0 = math.floor(tonumber(b[2]) / SH)
+    local m = redis.call('ZCOUNT', KEYS[1], '-inf', '(' .. string.format('%d', r0 * SH))
+    local c = redis.call('ZCOUNT', KEYS[1], string.format('%d', r0 * SH), '(' .. string.format('%d', (r0 + 1) * SH))
     if m > 0 then
       local old = redis.call('ZRANGE', KEYS[1], 0, m - 1, 'WITHSCORES')
-      for i = 1, #old, 2 do ids[#ids + 1] = old[i]; rounds[#rounds + 1] = old[i + 1] end
+      for i = 1, #old, 2 do ids[#ids + 1] = old[i]; scores[#scores + 1] = old[i + 1] end
     end
-    floyd(c, k - m, m, positions)
+    floyd(c, k - m, m, pos)
   end
-  -- Resolve every position before removing anything: ranks shift as members leave.
-  for _, p in ipairs(positions) do
-    local e = redis.call('ZRANGE', KEYS[1], p, p, 'WITHSCORES')
-    ids[#ids + 1] = e[1]; rounds[#rounds + 1] = e[2]
+  -- Resolve positions to members before removing anything (ranks shift as members leave).
+  -- Nearby positions are read with one ZRANGE over their window: at most GAP members are read
+  -- per deleted one, so the cost stays proportional to k, not to N.
+  local GAP, i = 4, 1
+  while i <= #pos do
+    local j = i
+    while j < #pos and pos[j + 1] - pos[j] <= GAP and pos[j + 1] - pos[i] < 2000 do j = j + 1 end
+    local win = redis.call('ZRANGE', KEYS[1], pos[i], pos[j], 'WITHSCORES')
+    for q = i, j do
+      local o = 2 * (pos[q] - pos[i])
+      ids[#ids + 1] = win[o + 1]; scores[#scores + 1] = win[o + 2]
+    end
+    i = j + 1
   end
-  local dn, ds, db = {}, {}, {}
-  local CH = 500
+  local dn, ds = {}, {}
+  for q = 1, #ids do
+    local sc = tonumber(scores[q])
+    local r = math.floor(sc / SH)
+    dn[r] = (dn[r] or 0) + 1
+    ds[r] = (ds[r] or 0) + sc % SH
+  end
+  local CH = 1000
   for a = 1, #ids, CH do
-    local bnd = math.min(a + CH - 1, #ids)
-    local sl, tomb = {}, {}
-    for i = a, bnd do sl[#sl + 1] = ids[i]; tomb[#tomb + 1] = ids[i]; tomb[#tomb + 1] = round end
-    local st = redis.call('HMGET', KEYS[3], unpack(sl))
-    local by = redis.call('HMGET', KEYS[4], unpack(sl))
-    for j = 1, #sl do
-      local r = rounds[a + j - 1]
-      dn[r] = (dn[r] or 0) + 1
-      ds[r] = (ds[r] or 0) + (tonumber(st[j]) or 0)
-      db[r] = (db[r] or 0) + (tonumber(by[j]) or 0)
-    end
+    local sl = {}
+    for q = a, math.min(a + CH - 1, #ids) do sl[#sl + 1] = ids[q] end
     redis.call('ZREM', KEYS[1], unpack(sl))
     redis.call('HDEL', KEYS[2], unpack(sl))
-    redis.call('HDEL', KEYS[3], unpack(sl))
-    redis.call('HDEL', KEYS[4], unpack(sl))
-    redis.call('HSET', KEYS[6], unpack(tomb))
   end
   for r, v in pairs(dn) do
-    redis.call('HINCRBY', KEYS[5], 'n:' .. r, -v)
-    redis.call('HINCRBY', KEYS[5], 's:' .. r, -ds[r])
-    redis.call('HINCRBY', KEYS[5], 'b:' .. r, -db[r])
+    local rs = string.format('%d', r)
+    redis.call('HINCRBY', KEYS[3], 'n:' .. rs, -v)
+    redis.call('HINCRBY', KEYS[3], 's:' .. rs, -ds[r])
   end
 end
 local report = cjson.encode({round = tonumber(round), strategy = strategy, alpha = ARGV[3], before = n,
                              deleted = k, remaining = n - k})
 local joined = table.concat(ids, '\n')
-redis.call('HSET', KEYS[7], round, report)
-redis.call('HSET', KEYS[8], round, joined)
-redis.call('HSET', KEYS[9], 'last_round', round)
-redis.call('HINCRBY', KEYS[9], 'deleted_total', k)
-redis.call('HSETNX', KEYS[10], 'seed', ARGV[9])
+redis.call('HSET', KEYS[4], round, report)
+redis.call('HSET', KEYS[5], round, joined)
+redis.call('HSET', KEYS[6], 'last_round', round)
+redis.call('HINCRBY', KEYS[6], 'deleted_total', k)
+redis.call('HSETNX', KEYS[7], 'seed', ARGV[9])
 return {report, joined}
 """

@@ -5,14 +5,11 @@ Key layout (all keys of a run share the Redis Cluster hash tag ``{run_id}``):
 =========================  ======  ===========================================================
 ``fg:{run}:schema``        string  the run's :class:`TrajectorySchema` (protobuf), set once
 ``fg:{run}:traj``          hash    trajectory id -> encoded Trajectory (protobuf)
-``fg:{run}:idx``           zset    trajectory id, score = origin round (canonical order)
-``fg:{run}:steps``         hash    trajectory id -> T
-``fg:{run}:bytes``         hash    trajectory id -> payload size
-``fg:{run}:count``         hash    ``n:R`` / ``s:R`` / ``b:R`` -> trajectories / steps / bytes of origin round R
-``fg:{run}:tomb``          hash    deleted trajectory id -> round at whose end it was deleted
+``fg:{run}:idx``           zset    trajectory id, score = origin round * 2**21 + T (canonical order)
+``fg:{run}:count``         hash    ``n:R`` / ``s:R`` -> trajectories / steps of origin round R
 ``fg:{run}:ends``          hash    round -> JSON report of that round boundary
 ``fg:{run}:dels``          hash    round -> newline-joined ids deleted at that boundary
-``fg:{run}:stat``          hash    ``last_round``, ``deleted_total``, ``refused_deleted``
+``fg:{run}:stat``          hash    ``last_round``, ``deleted_total``, ``refused_late``
 ``fg:{run}:cfg``           hash    ``seed``: the run seed the boundaries were drawn with
 ``fg:{run}:corrupt``       set     ids whose stored value did not decode (seen by any reader)
 ``fg:{run}:meta:NAME``     string  small blobs (weights, manifests) put by other components
@@ -59,8 +56,7 @@ class _Keys:
     def __init__(self, run_id: str):
         p = f"fg:{{{run_id}}}:"
         self.prefix = p
-        for name in ("schema", "traj", "idx", "steps", "bytes", "count", "tomb", "ends", "dels", "stat", "cfg",
-                     "corrupt"):
+        for name in ("schema", "traj", "idx", "count", "ends", "dels", "stat", "cfg", "corrupt"):
             setattr(self, name, p + name)
 
     def meta(self, key: str) -> str:
@@ -68,12 +64,11 @@ class _Keys:
 
     @property
     def index_keys(self) -> list[str]:
-        return [self.idx, self.traj, self.steps, self.bytes, self.count, self.tomb, self.stat]
+        return [self.idx, self.traj, self.count, self.stat]
 
     @property
     def end_keys(self) -> list[str]:
-        return [self.idx, self.traj, self.steps, self.bytes, self.count, self.tomb, self.ends, self.dels, self.stat,
-                self.cfg]
+        return [self.idx, self.traj, self.count, self.ends, self.dels, self.stat, self.cfg]
 
 
 def _s(v: bytes | str) -> str:
@@ -156,8 +151,10 @@ class TrajectoryStore:
 
         All trajectories are checked against the schema first: one bad trajectory stores nothing.
         Each batch (``batch_size`` trajectories or ``batch_bytes``) is one MULTI/EXEC transaction,
-        so a concurrent round boundary sees a batch entirely or not at all. Ids already deleted at
-        an earlier boundary are refused silently (counted in ``stats()['refused_deleted']``).
+        so a concurrent round boundary sees a batch entirely or not at all. A trajectory that is not
+        stored and whose origin round has already ended is refused (a late or replayed write: it
+        would escape that round's deletion, or bring a deleted trajectory back); it is left out of
+        the returned count, logged, and counted in ``stats()['refused_late_writes']``.
         """
         trajs = list(trajs)
         if not trajs:
@@ -201,7 +198,7 @@ class TrajectoryStore:
         for t, p in zip(trajs, payloads):
             tid = t.id
             mapping[tid] = p
-            args += [tid, int(t.round), t.steps, len(p)]
+            args += [tid, int(t.round), t.steps, index_score(t.round, t.steps)]
         pipe = self.client.pipeline(transaction=True)
         # One HSET per trajectory: a single variadic HSET of megabytes is about twice as slow.
         for tid, p in mapping.items():
@@ -219,7 +216,10 @@ class TrajectoryStore:
                 raise StoreError(f"Redis is out of memory storing run {self.run_id!r}: {e}; {stored_before} "
                                  "trajectories of this call were stored, this batch was not") from None
             raise
-        return int(res[-1][0])
+        new, late = int(res[-1][0]), int(res[-1][1])
+        if late:
+            log.warning("run %s: refused %d trajectories of rounds that have already ended", self.run_id, late)
+        return new
 
     # -- counting ---------------------------------------------------------------------------
     def _counts(self) -> dict[str, int]:
@@ -246,12 +246,16 @@ class TrajectoryStore:
         return dict(sorted(out.items()))
 
     def ids(self) -> list[str]:
-        """Stored ids in canonical order: by origin round, then by id (bytewise)."""
+        """Stored ids in canonical order: by origin round, then length, then id (bytewise)."""
         return [_s(m) for m in self.client.zrange(self.keys.idx, 0, -1)]
 
-    def members(self) -> list[tuple[str, int]]:
-        """(id, origin round) of every stored trajectory, in canonical order."""
-        return [(_s(m), int(s)) for m, s in self.client.zrange(self.keys.idx, 0, -1, withscores=True)]
+    def members(self) -> list[tuple[str, int, int]]:
+        """(id, origin round, steps) of every stored trajectory, in canonical order."""
+        out = []
+        for m, sc in self.client.zrange(self.keys.idx, 0, -1, withscores=True):
+            r, t = divmod(int(sc), SCORE_SHIFT)
+            out.append((_s(m), r, t))
+        return out
 
     # -- reading ----------------------------------------------------------------------------
     def read(self, ids: Sequence[str] | None = None) -> list[Trajectory]:
@@ -357,16 +361,15 @@ class TrajectoryStore:
         by_round: dict[str, dict[str, int]] = {}
         for k, v in c.items():
             kind, r = k.split(":", 1)
-            d = by_round.setdefault(r, {"trajectories": 0, "steps": 0, "bytes": 0})
-            d[{"n": "trajectories", "s": "steps", "b": "bytes"}[kind]] = v
+            d = by_round.setdefault(r, {"trajectories": 0, "steps": 0})
+            d[{"n": "trajectories", "s": "steps"}[kind]] = v
         by_round = {r: d for r, d in sorted(by_round.items(), key=lambda kv: int(kv[0])) if d["trajectories"] > 0}
         st = {_s(k): int(v) for k, v in self.client.hgetall(self.keys.stat).items()}
         schema = self.schema()
         pipe = self.client.pipeline(transaction=False)
         pipe.zcard(self.keys.idx)
         pipe.scard(self.keys.corrupt)
-        pipe.hlen(self.keys.tomb)
-        n, corrupt, tomb = pipe.execute()
+        n, corrupt = pipe.execute()
         return {
             "run_id": self.run_id,
             "schema": schema.to_dict() if schema else None,
@@ -375,12 +378,20 @@ class TrajectoryStore:
             "by_origin_round": by_round,
             "rounds_ended": [r.to_dict() for r in self.round_reports()],
             "deleted_total": st.get("deleted_total", 0),
-            "deleted_ids_remembered": int(tomb),
-            "refused_rewrites_of_deleted": st.get("refused_deleted", 0),
+            "refused_late_writes": st.get("refused_late", 0),
             "corrupt_entries_seen": int(corrupt),
-            "memory": {"payload_bytes": sum(d["bytes"] for d in by_round.values()),
+            "memory": {"trajectories_bytes_estimate": self._memory_usage(self.keys.traj),
+                       "index_bytes_estimate": self._memory_usage(self.keys.idx),
                        "server_used_memory_bytes": server_memory(self.client)},
         }
+
+    def _memory_usage(self, key: str) -> int | None:
+        # MEMORY USAGE samples a few fields of a hash: cheap, and an estimate for large ones.
+        try:
+            v = self.client.memory_usage(key, samples=64)
+            return int(v) if v is not None else 0
+        except redis.exceptions.ResponseError:
+            return None
 
     # -- small blobs ------------------------------------------------------------------------
     def put_meta(self, key: str, value: bytes) -> None:
@@ -410,6 +421,15 @@ class TrajectoryStore:
             removed += self.client.unlink(*batch)
         self._schema = None
         return int(removed)
+
+
+SCORE_SHIFT = 2**21
+"""Index score = origin round * SCORE_SHIFT + T (see lua.py); T < SCORE_SHIFT, round < 2**31."""
+
+
+def index_score(round: int, steps: int) -> str:
+    """The index score of a trajectory, formatted exactly (Lua would round it)."""
+    return str(int(round) * SCORE_SHIFT + int(steps))
 
 
 def _check_round(round: object) -> None:

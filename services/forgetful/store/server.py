@@ -96,7 +96,8 @@ class EmbeddedRedis:
 
     def __init__(self, *, binary: str | None = None, appendonly: bool = False, appendfsync: str = "everysec",
                  tcp: bool = False, port: int | None = None, maxmemory: int | str | None = None,
-                 password: str | None = None, startup_timeout: float = 15.0, extra_args: tuple[str, ...] = ()):
+                 password: str | None = None, tls: dict | None = None, startup_timeout: float = 15.0,
+                 extra_args: tuple[str, ...] = ()):
         if appendfsync not in APPENDFSYNC_CHOICES:
             raise StoreError(f"appendfsync {appendfsync!r} is not one of {', '.join(APPENDFSYNC_CHOICES)}")
         self.binary = redis_binary(binary)
@@ -106,6 +107,11 @@ class EmbeddedRedis:
         self.password = password
         self.startup_timeout = startup_timeout
         self.extra_args = tuple(extra_args)
+        # tls: {"cert": PATH, "key": PATH, "ca": PATH}; TLS only (no plain port), needs a TLS build.
+        self.tls = dict(tls) if tls else None
+        if self.tls and set(self.tls) != {"cert", "key", "ca"}:
+            raise StoreError(f"tls needs exactly the keys cert, key, ca; got {sorted(self.tls)}")
+        tcp = tcp or bool(self.tls)
         # Short prefix under /tmp: unix socket paths are limited to about 100 bytes.
         self.dir = Path(tempfile.mkdtemp(prefix="fg-redis-", dir="/tmp" if os.path.isdir("/tmp") else None))
         self.socket_path = None if (tcp or port) else str(self.dir / "redis.sock")
@@ -122,7 +128,12 @@ class EmbeddedRedis:
     def _args(self) -> list[str]:
         a = [self.binary, "--daemonize", "no", "--dir", str(self.dir), "--logfile", str(self.dir / "redis.log"),
              "--save", "", "--appendonly", "yes" if self.appendonly else "no", "--appendfsync", self.appendfsync,
-             "--maxmemory-policy", "noeviction", "--port", str(self.port), "--bind", "127.0.0.1"]
+             "--maxmemory-policy", "noeviction", "--bind", "127.0.0.1"]
+        if self.tls:
+            a += ["--port", "0", "--tls-port", str(self.port), "--tls-cert-file", self.tls["cert"],
+                  "--tls-key-file", self.tls["key"], "--tls-ca-cert-file", self.tls["ca"], "--tls-auth-clients", "no"]
+        else:
+            a += ["--port", str(self.port)]
         if self.socket_path:
             a += ["--unixsocket", self.socket_path, "--unixsocketperm", "700"]
         if self.maxmemory is not None:
@@ -178,6 +189,8 @@ class EmbeddedRedis:
         """URL of the server (``unix://`` socket path, or ``redis://127.0.0.1:PORT``); no password in it."""
         if self.socket_path:
             return f"unix://{self.socket_path}"
+        if self.tls:
+            return f"rediss://127.0.0.1:{self.port}?ssl_ca_certs={quote(self.tls['ca'])}&ssl_cert_reqs=required"
         return f"redis://127.0.0.1:{self.port}"
 
     def client(self, retries: int = 10) -> redis.Redis:

@@ -221,6 +221,8 @@ class TrajectorySchema:
                 raise bad(f"{name} must be a non-negative integer, got {v!r}")
         if int(t.seed) >= 2**64:
             raise bad(f"seed {t.seed} does not fit in 64 bits")
+        if int(t.round) >= 2**31:
+            raise bad(f"round {t.round} is too large (the index holds rounds below 2**31)")
         if t.env != self.env:
             raise bad(f"env {t.env!r} differs from the run's {self.env!r}")
         if tuple(t.features) != self.features:
@@ -241,6 +243,8 @@ class TrajectorySchema:
         T = len(t.actions)
         if T < 1:
             raise bad("has no steps (actions is empty)")
+        if T >= 2**21:
+            raise bad(f"has {T} steps; the index holds trajectories shorter than 2**21 steps")
         if len(t.observations) != T + 1:
             raise bad(f"observations has {len(t.observations)} rows; T+1 = {T + 1} expected (s_0..s_T)")
         r = t.rewards

@@ -47,10 +47,11 @@ def envs_cmd(as_json: bool = typer.Option(False, "--json", help="Print JSON inst
 from .store.cli import app as _store_app  # noqa: E402
 
 app.add_typer(_store_app, name="store")
-from .runtime.cli import estimators_cmd, run_cmd  # noqa: E402
+from .runtime.cli import bench_cmd, estimators_cmd, run_cmd  # noqa: E402
 
 app.command("run")(run_cmd)
 app.command("estimators")(estimators_cmd)
+app.command("bench")(bench_cmd)
 from .theory.cli import app as _theory_app  # noqa: E402
 app.add_typer(_theory_app, name="theory")
 from .policy.cli import train_policy_cmd  # noqa: E402

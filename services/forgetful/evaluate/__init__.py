@@ -4,11 +4,11 @@ from .gaps import mean_gap, robustness_gap
 from .protocol import baseline_protocol, evaluate_protocol
 from .providers import (ContextProvider, DefaultContext, TrueContext, default_context_factory,
                         true_context_factory)
-from .returns import (EvalConfig, RandomPolicy, default_baseline, episode_seed, evaluate_returns,
+from .returns import (EvalConfig, RandomPolicy, default_baseline, episode_seed, evaluate_returns, evaluate_sets,
                       random_returns, true_returns)
 
 __all__ = [
     "ContextProvider", "DefaultContext", "EvalConfig", "RandomPolicy", "TrueContext", "baseline_protocol",
-    "default_baseline", "default_context_factory", "episode_seed", "evaluate_protocol", "evaluate_returns",
+    "default_baseline", "default_context_factory", "episode_seed", "evaluate_protocol", "evaluate_returns", "evaluate_sets",
     "mean_gap", "random_returns", "robustness_gap", "true_context_factory", "true_returns",
 ]

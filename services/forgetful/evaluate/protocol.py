@@ -9,7 +9,7 @@ import numpy as np
 from ..errors import ForgetfulError
 from .gaps import mean_gap, robustness_gap
 from .providers import ContextProvider, default_context_factory
-from .returns import evaluate_returns
+from .returns import evaluate_sets
 
 
 def evaluate_protocol(policy, provider_factory: Callable[[np.ndarray], ContextProvider], episodes: int = 10,
@@ -28,7 +28,7 @@ def evaluate_protocol(policy, provider_factory: Callable[[np.ndarray], ContextPr
     sets = policy.eval_sets()
     j_star = np.asarray(data["j_star"], dtype=np.float64)
     max_steps = data.get("max_steps")
-    j_pi = np.stack([evaluate_returns(policy, s, provider_factory, episodes, seed, batch, max_steps) for s in sets])
+    j_pi = evaluate_sets(policy, sets, provider_factory, episodes, seed, batch, max_steps)
     return {"j_pi": j_pi.tolist(), "j_star": j_star.tolist(), "contexts": [s.values.tolist() for s in sets],
             "robustness_gap": robustness_gap(j_star, j_pi), "mean_gap": mean_gap(j_star, j_pi),
             "episodes": episodes, "seed": seed}

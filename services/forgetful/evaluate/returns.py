@@ -84,7 +84,8 @@ def _raw(contexts: ContextSet | np.ndarray, n_features: int) -> np.ndarray:
 
 def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
                      provider_factory: Callable[[np.ndarray], ContextProvider], episodes: int = 10,
-                     seed: int = 0, batch: int | None = None, max_steps: int | None = None) -> np.ndarray:
+                     seed: int = 0, batch: int | None = None, max_steps: int | None = None,
+                     seed_ids: Sequence[int] | None = None) -> np.ndarray:
     """Mean undiscounted return per context, (M,), over ``episodes`` deterministic episodes each.
 
     Work is cut into waves of ``batch`` (context, episode) slots. In each wave every slot starts a
@@ -93,6 +94,7 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
     its last observation, and action 0, until the wave ends). ``provider_factory`` receives the
     wave's raw contexts (N, F), N <= batch, and returns the provider for that wave.
     ``max_steps`` (optional) cuts every episode after that many steps (for quick checks).
+    ``seed_ids`` (default ``0..M-1``) is the context index each row's reset seeds derive from.
     """
     if isinstance(contexts, ContextSet) and tuple(contexts.features) != tuple(policy.features):
         raise ForgetfulError(f"contexts vary {contexts.features}, the policy {policy.features}")
@@ -102,6 +104,9 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
     feats = tuple(policy.features)
     raw = _raw(contexts, len(feats))
     M = len(raw)
+    ids = np.arange(M) if seed_ids is None else np.asarray(seed_ids, dtype=np.int64)
+    if ids.shape != (M,) or np.any(ids < 0):
+        raise ForgetfulError(f"seed_ids must be {M} non-negative integers; got shape {ids.shape}")
     jobs = [(m, e) for e in range(episodes) for m in range(M)]
     n = int(batch or min(len(jobs), DEFAULT_BATCH))
     if n <= 0:
@@ -112,7 +117,13 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
     def ctx_dicts(rows: np.ndarray) -> list[dict[str, float]]:
         return [dict(zip(feats, map(float, r))) for r in rows]
 
-    venv = make_vec(policy.env, ctx_dicts(raw[[jobs[i][0] for i in range(n)]]))
+    first = ctx_dicts(raw[[jobs[i][0] for i in range(n)]])
+    if spec.backend == "brax":
+        # A Brax batch is jit-compiled for its size (tens of seconds on CPU): keep it for reuse.
+        key = (spec.name, n)
+        venv = _BRAX_BATCHES.get(key) or _BRAX_BATCHES.setdefault(key, make_vec(policy.env, first))
+    else:
+        venv = make_vec(policy.env, first)
     sync = hasattr(venv, "envs")
     try:
         for w0 in range(0, len(jobs), n):
@@ -124,10 +135,10 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
             active = np.zeros(n, dtype=bool)
             active[:k] = True
             if sync:
-                seeds: list[int | None] = [episode_seed(seed, m, e) for m, e in wave] + [None] * (n - k)
+                seeds: list[int | None] = [episode_seed(seed, ids[m], e) for m, e in wave] + [None] * (n - k)
                 obs, _ = venv.reset(seed=seeds, options={"reset_mask": active.copy()})
             else:
-                obs, _ = venv.reset(seed=episode_seed(seed, -1, w0))
+                obs, _ = venv.reset(seed=_wave_seed(seed, w0))
             obs = np.asarray(obs, dtype=np.float32).copy()
             # The provider sees only the wave's real slots (the last wave may not fill the batch).
             provider = provider_factory(wave_raw[:k])
@@ -138,7 +149,11 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
                 c = np.asarray(provider.estimate(obs[:k].copy()), dtype=np.float32)
                 if c.shape != (k, len(feats)):
                     raise ForgetfulError(f"the context provider returned shape {c.shape}; expected ({k}, {len(feats)})")
-                idx = np.flatnonzero(active)
+                if sync:
+                    idx = np.flatnonzero(active)
+                else:  # a jitted policy: keep the batch shape fixed (no recompiles)
+                    idx = np.arange(n)
+                    c = np.concatenate([c, np.repeat(c[:1], n - k, axis=0)])
                 a_act = policy.act(obs[idx], c[idx], deterministic=True)
                 actions = np.zeros((n,) + a_act.shape[1:], dtype=a_act.dtype)
                 actions[idx] = a_act
@@ -159,8 +174,33 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
                     active &= ~(np.asarray(term, bool) | np.asarray(trunc, bool) | cut)
             np.add.at(totals, rows[:k], ret[:k])
     finally:
-        venv.close()
+        if spec.backend != "brax":
+            venv.close()
     return totals / episodes
+
+
+_BRAX_BATCHES: dict[tuple[str, int], object] = {}
+
+
+def _wave_seed(seed: int, wave_start: int) -> int:
+    return int(np.random.SeedSequence(int(seed), spawn_key=(int(wave_start),)).generate_state(1)[0])
+
+
+def evaluate_sets(policy: ActingPolicy, sets: Sequence[ContextSet], provider_factory, episodes: int = 10,
+                  seed: int = 0, batch: int | None = None, max_steps: int | None = None) -> np.ndarray:
+    """J per set and context, (S, M): all sets in ONE batched evaluation.
+
+    Context ``i`` of every set draws its episodes' reset seeds from index ``i`` (as if each set were
+    evaluated alone); J* and every J_pi are computed this way, so they share initial states.
+    """
+    sizes = {len(s) for s in sets}
+    if len(sizes) != 1:
+        raise ForgetfulError(f"evaluation sets must have equal sizes; got {sorted(sizes)}")
+    allc = np.concatenate([s.values for s in sets])
+    m = sizes.pop()
+    out = evaluate_returns(policy, allc, provider_factory, episodes, seed, batch, max_steps,
+                           seed_ids=np.tile(np.arange(m), len(sets)))
+    return out.reshape(len(sets), -1)
 
 
 def default_baseline(policy: ActingPolicy, contexts: ContextSet | np.ndarray, episodes: int = 10,

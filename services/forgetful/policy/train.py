@@ -142,20 +142,25 @@ def train_policy(cfg: PolicyConfig) -> Path:
 def compute_j_star(folder: str | Path, episodes: int = 10, seed: int = 0, baselines: bool = True,
                    batch: int | None = None, max_steps: int | None = None) -> dict[str, Any]:
     """(Re)compute ``j_star.json`` of a policy folder: J* per eval set and context, and baselines."""
-    from ..evaluate.returns import default_baseline, random_returns, true_returns
+    from ..evaluate.providers import default_context_factory, true_context_factory
+    from ..evaluate.returns import RandomPolicy, evaluate_sets
 
     pol = UniversalPolicy.load(folder)
     sets = pol.eval_sets()
     t0 = time.perf_counter()
-    js = [true_returns(pol, s, episodes, seed, batch, max_steps).tolist() for s in sets]
+    spec = get_spec(pol.env)
+    js = evaluate_sets(pol, sets, true_context_factory(spec, pol.features), episodes, seed, batch,
+                       max_steps).tolist()
     data: dict[str, Any] = {"episodes": episodes, "seed": seed, "max_steps": max_steps, "deterministic": True,
                             "sets": [s.seed for s in sets], "j_star": js}
     data["j_star_seconds"] = round(time.perf_counter() - t0, 2)
     if baselines:
         t1 = time.perf_counter()
-        data["j_default"] = [default_baseline(pol, s, episodes, seed, batch, max_steps).tolist() for s in sets]
-        data["j_random"] = [random_returns(pol.env, pol.features, s, episodes, seed, batch, max_steps).tolist()
-                            for s in sets]
+        data["j_default"] = evaluate_sets(pol, sets, default_context_factory(spec, pol.features), episodes,
+                                          seed, batch, max_steps).tolist()
+        data["j_random"] = evaluate_sets(RandomPolicy(pol.env, pol.features, seed), sets,
+                                         true_context_factory(spec, pol.features), episodes, seed, batch,
+                                         max_steps).tolist()
         data["baseline_seconds"] = round(time.perf_counter() - t1, 2)
     data["summary"] = {k: float(np.mean(data[k])) for k in ("j_star", "j_default", "j_random") if k in data}
     Path(folder, "j_star.json").write_text(json.dumps(data))

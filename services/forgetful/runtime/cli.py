@@ -85,3 +85,27 @@ def estimators_cmd(
         return
     for r in rows:
         typer.echo(f"{r['name']:<11} params {r['params']:>7,}  macs {r['macs']:>7,}")
+
+
+def bench_cmd(
+    which: str = typer.Argument("all", help="rollout, learner, store, run or all."),
+    quick: bool = typer.Option(False, "--quick", help="Small budgets (seconds, for CI)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Measure rollout, learner, store and run speed against baselines measured in the same call."""
+    from .bench import PARTS, run_bench
+
+    if which not in (*PARTS, "all"):
+        raise ForgetfulError(f"unknown benchmark {which!r}; valid: {', '.join(PARTS)}, all")
+    res = run_bench(which, quick)
+    if as_json:
+        typer.echo(json.dumps(res, indent=1, default=float))
+        return
+    for part, figs in res.items():
+        typer.echo(f"[{part}]")
+        for k, v in figs.items():
+            if isinstance(v, dict):
+                for k2, v2 in v.items():
+                    typer.echo(f"  {k}.{k2}: {v2}")
+            else:
+                typer.echo(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")

@@ -100,7 +100,7 @@ class RunConfig:
 
     def derived_run_id(self) -> str:
         h = hashlib.sha256(json.dumps(self.identity(), sort_keys=True).encode()).hexdigest()[:10]
-        feats = "+".join(self.features)
+        feats = ".".join(self.features)
         return f"{self.env}-{feats}-{self.estimator}-{self.deletion}-a{self.alpha:g}-s{self.seed}-{h}"[:128]
 
     def to_dict(self) -> dict:

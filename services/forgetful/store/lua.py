@@ -8,8 +8,10 @@ removes exactly two entries per trajectory (index member, payload field) - nothi
 is kept anywhere else.
 """
 
-# Index the trajectories just written by the same MULTI/EXEC (an HSET of each payload precedes this
-# script in the transaction, so payload and index appear together or not at all).
+# Index the trajectories whose payloads the same pipeline has just written (HSETs before this
+# script on the same connection). This script is the commit point of a batch: the whole batch
+# becomes visible at once, and only ids whose payload is really stored are indexed (a payload HSET
+# refused for lack of memory leaves its id out, so counts never include a missing trajectory).
 # KEYS: idx, traj, count, stat.  ARGV: (id, origin round, steps, score)* - the score is formatted by
 # Python: Lua would print a number above 1e14 with %.14g and lose digits.
 # Returns {new, refused}. Refused: ids not stored whose origin round has already ended (a late or
@@ -26,7 +28,9 @@ local new, seen = 0, {}
 local zadd, upd, late, dn, ds = {}, {}, {}, {}, {}
 for i = 1, n do
   local id, r, t, sc = ids[i], ARGV[4 * i - 2], tonumber(ARGV[4 * i - 1]), ARGV[4 * i]
-  if score[i] then
+  if redis.call('HEXISTS', KEYS[2], id) == 0 then
+    -- payload not stored (refused for memory): do not index it
+  elseif score[i] then
     -- A rewrite: the payload was replaced; keep the step sums exact if its length changed.
     local old = tonumber(score[i])
     if old ~= tonumber(sc) then

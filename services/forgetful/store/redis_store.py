@@ -25,18 +25,18 @@ from __future__ import annotations
 import json
 import logging
 import re
-from concurrent.futures import ThreadPoolExecutor
+import threading
 from typing import Iterable, Sequence
 
 import numpy as np
 import redis
-from redis.exceptions import ExecAbortError, OutOfMemoryError, ResponseError
+from redis.exceptions import NoScriptError, OutOfMemoryError, ResponseError
 
 from . import lua
 from .deletion import Deletion, RoundDeletion, keep_positions, seed_words
 from .errors import CorruptEntry, SchemaError, StoreError
 from .server import check_no_eviction
-from .trajectory import Trajectory, TrajectorySchema, decode, encode
+from .trajectory import Trajectory, TrajectorySchema, decode, encode_parts
 
 log = logging.getLogger("forgetful.store")
 
@@ -103,8 +103,10 @@ class TrajectoryStore:
         self.batch_bytes = int(batch_bytes)
         self.read_batch = int(read_batch)
         self._schema: TrajectorySchema | None = None
-        self._pool: ThreadPoolExecutor | None = None
+        self._arena: bytearray | None = None
+        self._lock = threading.Lock()
         self._index = client.register_script(lua.INDEX)
+        client.script_load(lua.INDEX)  # add() calls it by its SHA inside pipelines
         self._end = client.register_script(lua.END_ROUND)
         self.skipped_corrupt = 0
         """Undecodable or off-schema entries this object has skipped while reading."""
@@ -150,8 +152,8 @@ class TrajectoryStore:
         """Store ``trajs``; returns how many ids were new (rewrites replace, never duplicate).
 
         All trajectories are checked against the schema first: one bad trajectory stores nothing.
-        Each batch (``batch_size`` trajectories or ``batch_bytes``) is one MULTI/EXEC transaction,
-        so a concurrent round boundary sees a batch entirely or not at all. A trajectory that is not
+        Each batch (``batch_size`` trajectories or ``batch_bytes``) becomes visible at once, when its
+        index script runs, so a concurrent round boundary sees a batch entirely or not at all. A trajectory that is not
         stored and whose origin round has already ended is refused (a late or replayed write: it
         would escape that round's deletion, or bring a deleted trajectory back); it is left out of
         the returned count, logged, and counted in ``stats()['refused_late_writes']``.
@@ -165,7 +167,7 @@ class TrajectoryStore:
                 raise SchemaError(f"add() takes Trajectory objects, got {type(t).__name__}")
             schema.check(t, self.run_id)
         # Batches: at most batch_size trajectories and (beyond the first) batch_bytes each.
-        bounds, i = [], 0
+        new, i = 0, 0
         while i < len(trajs):
             j, size = i, 0
             while j < len(trajs) and j - i < self.batch_size:
@@ -173,49 +175,72 @@ class TrajectoryStore:
                 if j > i and size > self.batch_bytes:
                     break
                 j += 1
-            bounds.append((i, j))
+            new += self._write(trajs[i:j], i)
             i = j
-        if len(bounds) == 1:
-            return self._write(trajs, [encode(t) for t in trajs], 0)
-        # Encode batch b+1 while batch b is on the wire and in the server (a 2-deep pipeline).
-        # Writes stay in order and stop at the first failed batch.
-        new, pending = 0, None
-        for a, b in bounds:
-            payloads = [encode(t) for t in trajs[a:b]]
-            if pending is not None:
-                new += pending.result()
-            pending = self._writer().submit(self._write, trajs[a:b], payloads, a)
-        return new + pending.result()
+        return new
 
-    def _writer(self) -> ThreadPoolExecutor:
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"fg-store-{self.run_id}")
-        return self._pool
+    def _encode_batch(self, trajs: Sequence[Trajectory]) -> list[memoryview]:
+        """Encode ``trajs`` into this store's reusable buffer; returns one view per trajectory.
 
-    def _write(self, trajs: Sequence[Trajectory], payloads: Sequence[bytes], stored_before: int) -> int:
+        Why a reusable buffer: a fresh 100 KB bytes object per trajectory (and another when the
+        client packs the command) costs the kernel two dozen page faults each - more than the
+        copy itself. The views are valid until the next call; _write sends them before that.
+        """
+        parts = [encode_parts(t) for t in trajs]
+        lengths = [sum(len(p) for p in ps) for ps in parts]
+        total = sum(lengths)
+        if self._arena is None or len(self._arena) < total:
+            self._arena = bytearray(max(total, 2 * len(self._arena or b"")))
+        arena, view, out, off = self._arena, memoryview(self._arena), [], 0
+        for ps, n in zip(parts, lengths):
+            start = off
+            for p in ps:
+                end = off + len(p)
+                arena[off:end] = p
+                off = end
+            out.append(view[start:off])
+        return out
+
+    def _write(self, trajs: Sequence[Trajectory], stored_before: int) -> int:
+        with self._lock:  # the encode buffer is reused: one batch in flight per store object
+            return self._write_locked(trajs, stored_before)
+
+    def _write_locked(self, trajs: Sequence[Trajectory], stored_before: int) -> int:
+        payloads = self._encode_batch(trajs)
         args: list = []
         mapping = {}
         for t, p in zip(trajs, payloads):
             tid = t.id
             mapping[tid] = p
             args += [tid, int(t.round), t.steps, index_score(t.round, t.steps)]
-        pipe = self.client.pipeline(transaction=True)
-        # One HSET per trajectory: a single variadic HSET of megabytes is about twice as slow.
-        for tid, p in mapping.items():
-            pipe.hset(self.keys.traj, tid, p)
-        self._index(keys=self.keys.index_keys, args=args, client=pipe)
-        try:
-            res = pipe.execute()
-        except (OutOfMemoryError, ExecAbortError) as e:
-            raise StoreError(f"Redis refused a batch of {len(trajs)} trajectories of run {self.run_id!r} "
-                             f"(out of memory under maxmemory with noeviction?): {e}. The first "
-                             f"{stored_before} trajectories of this call were stored, this batch was not; "
-                             "raise maxmemory or free space, then retry (writes are idempotent)") from None
-        except ResponseError as e:
-            if "OOM" in str(e):
-                raise StoreError(f"Redis is out of memory storing run {self.run_id!r}: {e}; {stored_before} "
-                                 "trajectories of this call were stored, this batch was not") from None
-            raise
+        # No MULTI: the payload HSETs run as they stream in (a transaction would hold them until
+        # EXEC and double the wait), and the index script is the commit point - atomic, and it
+        # indexes only payloads that are really there. A payload whose index step never ran is
+        # invisible to readers and counts (no index entry) and is indexed by a retry.
+        for attempt in (0, 1):
+            pipe = self.client.pipeline(transaction=False)
+            for tid, p in mapping.items():
+                pipe.hset(self.keys.traj, tid, p)
+            keys = self.keys.index_keys
+            pipe.evalsha(self._index.sha, len(keys), *keys, *args)
+            try:
+                res = pipe.execute()
+                break
+            except NoScriptError:
+                if attempt:
+                    raise
+                self.client.script_load(lua.INDEX)  # a restarted or flushed server
+            except OutOfMemoryError as e:
+                raise StoreError(f"Redis is out of memory (maxmemory reached, noeviction) storing run "
+                                 f"{self.run_id!r}: {e}. The first {stored_before} trajectories of this call "
+                                 "were stored, this batch was not; raise maxmemory or free space, then "
+                                 "retry (writes are idempotent)") from None
+            except ResponseError as e:
+                if "OOM" in str(e):
+                    raise StoreError(f"Redis is out of memory storing run {self.run_id!r}: {e}; "
+                                     f"{stored_before} trajectories of this call were stored, this batch "
+                                     "was not") from None
+                raise
         new, late = int(res[-1][0]), int(res[-1][1])
         if late:
             log.warning("run %s: refused %d trajectories of rounds that have already ended", self.run_id, late)

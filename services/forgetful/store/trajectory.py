@@ -306,6 +306,11 @@ def encode(t: Trajectory) -> bytes:
     objects and serialised again: the result is byte-identical to ``SerializeToString`` of the same
     message (see :func:`encode_reference`), at about a fifth of the cost for a 92 KB trajectory.
     """
+    return b"".join(encode_parts(t))
+
+
+def encode_parts(t: Trajectory) -> list:
+    """The pieces (bytes and memoryviews of the arrays) whose concatenation is :func:`encode`."""
     head = pb.Trajectory(format_version=FORMAT_VERSION, run_id=t.run_id, round=int(t.round), actor=int(t.actor),
                          episode=int(t.episode), weights_version=int(t.weights_version), env=t.env,
                          features=t.features, context=np.asarray(t.context, dtype=np.float64).tolist(),
@@ -315,7 +320,7 @@ def encode(t: Trajectory) -> bytes:
              flags]
     if t.context_estimates is not None:
         parts += _array_field(16, t.context_estimates)
-    return b"".join(parts)
+    return parts
 
 
 def encode_reference(t: Trajectory) -> bytes:

@@ -14,7 +14,7 @@ import typer
 from ..errors import ForgetfulError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="The paper's Section VI: ridge-regression deletion analysis and the digits exclusion experiment.")
+                  help="The paper's Section VI: the ridge deletion analysis and the digits exclusion experiment.")
 
 
 def _ints(text: str, name: str) -> tuple[int, ...]:
@@ -35,7 +35,11 @@ def _fmt(v: float) -> str:
     return f"{v:.6g}"
 
 
-@app.command("ridge")
+@app.command("ridge", help=(
+    "At one (lambda, sigma): the paper's D and C, Theorem 1's condition lambda D > C N / 2, the "
+    "corollary's conditions for k1, k2, k3, and the exact expected change of the test loss on deleting "
+    "one uniformly chosen training point. With --out: the map over (lambda, SNR) of where deletion "
+    "helps (ridge_map.json + ridge_map.png)."))
 def ridge_cmd(
     n: int = typer.Option(200, "--n", help="Number of training points N."),
     d: int = typer.Option(20, "--d", help="Feature dimension d."),
@@ -56,12 +60,7 @@ def ridge_cmd(
     out: Optional[Path] = typer.Option(None, "--out", help="Write ridge_map.json and ridge_map.png here."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON (the point analysis and the map summary)."),
 ) -> None:
-    """Ridge regression: D, C, Theorem 1, the corollary, the exact leave-one-out change, the map.
-
-    At one (lambda, sigma): the paper's D and C, Theorem 1's condition lambda D > C N / 2, the
-    corollary's conditions for k1, k2, k3, and the exact expected change of the test loss on deleting
-    one uniform point. With --out: the map over (lambda, SNR) of where deletion helps (JSON + PNG).
-    """
+    """Ridge regression: D, C, Theorem 1, the corollary, the exact leave-one-out change, the map."""
     from . import ridge as R
 
     cfg = R.RidgeConfig(n=n, d=d, radius=radius, w_norm=w_norm, sigma=sigma, lam=lam, seed=seed,
@@ -73,7 +72,7 @@ def ridge_cmd(
     res["map_summary"] = m.summary()
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        payload = {"config": R._config_dict(cfg), "point": res, "map": m.to_json()}
+        payload = {"config": R.config_dict(cfg), "point": res, "map": m.to_json()}
         (out / "ridge_map.json").write_text(json.dumps(payload, separators=(",", ":")))
         R.plot_map(m, out / "ridge_map.png")
         res["files"] = [str(out / "ridge_map.json"), str(out / "ridge_map.png")]

@@ -40,6 +40,7 @@ Quantities:
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -90,13 +91,13 @@ class RidgeConfig:
         def bad(name: str, value, rule: str) -> TheoryError:
             return TheoryError(f"{name} = {value!r} is invalid: {rule}")
 
-        if not isinstance(self.n, int) or self.n < 2:
+        if not isinstance(self.n, numbers.Integral) or self.n < 2:
             raise bad("n", self.n, "the number of training points must be an integer >= 2")
-        if not isinstance(self.d, int) or self.d < 1:
+        if not isinstance(self.d, numbers.Integral) or self.d < 1:
             raise bad("d", self.d, "the dimension must be an integer >= 1")
         for name in ("radius", "w_norm", "lam", "k1", "k2", "k3"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            if not (isinstance(v, numbers.Real) and math.isfinite(v) and v > 0):
                 raise bad(name, v, "must be a finite number > 0")
         if not (math.isfinite(self.sigma) and self.sigma >= 0):
             raise bad("sigma", self.sigma, "the noise standard deviation must be a finite number >= 0")
@@ -455,10 +456,11 @@ def analyse(cfg: RidgeConfig) -> dict:
     w_hat = ridge_fit(data.x, y, cfg.lam)
     d_real = d_sample(data.x, y, data.w_star, cfg.lam)
     t_grid = np.linspace(0.0, 1.0, 65)
-    f2 = path_second_derivatives(data.x, y, data.w_star, cfg.lam, t_grid)
+    f2 = np.abs(path_second_derivatives(data.x, y, data.w_star, cfg.lam, t_grid))
+    ef2 = float(np.abs(ne.second_derivative(cfg.sigma, t_grid)).max())
     exp_change, exp_loss = ne.change(cfg.sigma), ne.loss(cfg.sigma)
     return {
-        "config": _config_dict(cfg),
+        "config": config_dict(cfg),
         "snr": cfg.snr,
         "mu_max": float(mu[-1]),
         "trace_m": float(mu.sum()),
@@ -479,16 +481,16 @@ def analyse(cfg: RidgeConfig) -> dict:
             "first_order_change": -cfg.lam * d_real / cfg.n,
         },
         "c_check": {"c_paper": thm.c,
-                    "sup_t_expected_mean_f2": float(np.abs(ne.second_derivative(cfg.sigma, t_grid)).max()),
-                    "expectation_bound_holds": bool(np.abs(ne.second_derivative(cfg.sigma, t_grid)).max() <= thm.c),
-                    "max_i_sup_t_abs_f2": float(np.abs(f2).max()),
-                    "mean_i_sup_t_abs_f2": float(np.abs(f2).max(axis=1).mean()),
-                    "uniform_bound_holds": bool(np.abs(f2).max() <= thm.c),
-                    "average_bound_holds": bool(np.abs(f2).max(axis=1).mean() <= thm.c)},
+                    "sup_t_expected_mean_f2": ef2, "expectation_bound_holds": bool(ef2 <= thm.c),
+                    "max_i_sup_t_abs_f2": float(f2.max()),
+                    "mean_i_sup_t_abs_f2": float(f2.max(axis=1).mean()),
+                    "uniform_bound_holds": bool(f2.max() <= thm.c),
+                    "average_bound_holds": bool(f2.max(axis=1).mean() <= thm.c)},
     }
 
 
-def _config_dict(cfg: RidgeConfig) -> dict:
+def config_dict(cfg: RidgeConfig) -> dict:
+    """The config as JSON-ready plain data (grids as lists)."""
     d = asdict(cfg)
     d["lam_grid"] = list(cfg.lam_grid)
     d["snr_grid"] = list(cfg.snr_grid)
@@ -663,8 +665,8 @@ def grid(lo: float, hi: float, points: int, name: str) -> tuple[float, ...]:
 
 __all__: Sequence[str] = (
     "CorollaryCheck", "NoiseExpectation", "RidgeConfig", "RidgeData", "RidgeMap", "TheoremCheck",
-    "TheoryError", "analyse", "brute_force_loo_change", "c_closed_form", "corollary_conditions",
-    "corollary_constant", "d_closed_form", "d_sample", "expected_loo_change", "grid", "loo_change",
-    "loo_changes", "make_data", "noise_expectation", "path_point", "path_second_derivatives",
-    "path_weights", "plot_map", "points_table_markdown", "ridge_fit", "ridge_map", "clean_test_loss", "theorem_condition",
+    "TheoryError", "analyse", "brute_force_loo_change", "c_closed_form", "clean_test_loss", "config_dict",
+    "corollary_conditions", "corollary_constant", "d_closed_form", "d_sample", "expected_loo_change", "grid",
+    "loo_change", "loo_changes", "make_data", "noise_expectation", "path_point", "path_second_derivatives",
+    "path_weights", "plot_map", "points_table_markdown", "ridge_fit", "ridge_map", "theorem_condition",
 )

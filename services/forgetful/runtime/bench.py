@@ -1,0 +1,313 @@
+"""``forgetful bench``: figures measured side by side in one process run, on the same cores.
+
+Every figure is a ratio against a baseline measured in the same call:
+
+* rollout: env steps/s of the real rollout actors (policy + estimator in the loop, trajectories
+  written to a real Redis) against (a) the raw environment stepped with random actions in the same
+  vectorised layout (the physical limit) and (b) a naive loop that steps one environment and calls
+  the policy and the estimator once per step (the reference implementation's structure).
+* learner: estimator training samples/s against a bare PyTorch loop (same model, batch, data).
+* store: trajectory ingest against raw redis-py pipelined SETs of the same bytes; deletion time.
+* run: the default demo experiment end to end, split by phase.
+
+It lives in the runtime because the multi-actor figures use the real Ray actors.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+MUJOCO_ENV = "halfcheetah"
+
+
+def _policy_dir(env: str, features: tuple[str, ...], work: Path) -> Path:
+    """The shipped policy, or (for an environment without one) a minimally trained artifact.
+
+    Inference cost does not depend on how well a network was trained, so a tiny training run is an
+    honest stand-in for the speed figures.
+    """
+    from ..errors import ForgetfulError
+    from ..policy import PolicyConfig, shipped_policy_dir, train_policy
+
+    try:
+        return shipped_policy_dir(env, features)
+    except ForgetfulError:
+        out = work / f"policy-{env}"
+        if not (out / "manifest.json").exists():
+            train_policy(PolicyConfig(env=env, features=features, out=out, steps=300, n_eval_sets=1,
+                                      eval_set_size=1, eval_episodes=1, baselines=False, progress=False,
+                                      overrides={"learning_starts": 100} if env != "pendulum" else None))
+        return out
+
+
+def _setup_run(env: str, features: tuple[str, ...], arch: str, pdir: Path, url: str, run_id: str,
+               num_envs: int):
+    """A store with a schema and a published estimator version 1, so round 2 runs the estimator."""
+    from ..estimator.models import build
+    from ..estimator.table import WeightsTable
+    from ..estimator.weights import serialise
+    from ..policy import UniversalPolicy
+    from ..rollout.worker import WorkerConfig, estimator_identity
+    from ..store import TrajectorySchema, TrajectoryStore, connect
+
+    pol = UniversalPolicy.load(pdir)
+    client, _ = connect(url)
+    store = TrajectoryStore(client, run_id, seed=0)
+    store.drop()
+    store.declare_schema(TrajectorySchema(env, features, (pol.state_dim,), "float32",
+                                          () if pol.discrete else tuple(pol.action_space.shape),
+                                          "int64" if pol.discrete else "float32"))
+    ident = estimator_identity(run_id, env, features, arch, 4, pol)
+    torch.manual_seed(0)
+    model = build(ident.spec)
+    table = WeightsTable(store)
+    for v in range(1, 7):  # rounds up to 7 can run with "the previous version"
+        m, b = serialise(model, ident, v, v)
+        table.publish(v, m, b)
+    cfgs = [WorkerConfig(run_id=run_id, actor=a, env=env, features=features, policy_dir=str(pdir),
+                         estimator=arch, num_envs=num_envs, seed=0) for a in range(2)]
+    return pol, client, store, ident, cfgs
+
+
+def _raw_steps(env: str, num_envs: int, steps: int, seed: int = 0) -> float:
+    """Random-action stepping of the same SyncVectorEnv layout the workers use (resets included)."""
+    from ..envs import make_vec
+
+    venv = make_vec(env, [None] * num_envs, seed=seed)
+    venv.action_space.seed(seed)
+    venv.reset(seed=seed)
+    done_any = np.zeros(num_envs, bool)
+    n = 0
+    t0 = time.perf_counter()
+    while n < steps:
+        if done_any.any():
+            venv.reset(options={"reset_mask": done_any})
+        _, _, term, trunc, _ = venv.step(venv.action_space.sample())
+        done_any = np.asarray(term, bool) | np.asarray(trunc, bool)
+        n += num_envs
+    dt = time.perf_counter() - t0
+    venv.close()
+    return n / dt
+
+
+def _raw_worker(args) -> float:
+    torch.set_num_threads(1)
+    return _raw_steps(*args)
+
+
+def _naive_steps(pol, ident, env: str, steps: int) -> float:
+    """One environment; the policy and the estimator called once per step (batch 1)."""
+    from ..envs import make, normalise  # noqa: F401
+    from ..estimator.models import build
+    from ..estimator.online import EstimatorProvider
+
+    e = make(env, seed=0)
+    model = build(ident.spec)
+    prov = EstimatorProvider(model, ident.layout, 1)
+    rng = np.random.default_rng(0)
+    obs, _ = e.reset(seed=0)
+    prov.reset(np.array([True]), obs[None])
+    buf_o, buf_a = [], []
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        o = np.asarray(obs, np.float32)[None]
+        c = prov.estimate(o)
+        a = pol.act(o, c, deterministic=False, rng=rng)
+        prov.observe(a)
+        obs, r, term, trunc, _ = e.step(a[0])
+        buf_o.append(obs)
+        buf_a.append(a[0])
+        if term or trunc:
+            obs, _ = e.reset()
+            prov.reset(np.array([True]), np.asarray(obs, np.float32)[None])
+            buf_o, buf_a = [], []
+    return steps / (time.perf_counter() - t0)
+
+
+def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJOCO_ENV),
+                  arch: str = "mlp-narrow") -> dict:
+    import multiprocessing as mp
+
+    import ray
+
+    from ..rollout.worker import RolloutWorker
+    from ..store import EmbeddedRedis
+
+    torch.set_num_threads(1)
+    out: dict = {"arch": arch, "per_env": {}}
+    work = Path(tempfile.mkdtemp(prefix="fg-bench-"))
+    num_envs = 16
+    with EmbeddedRedis(tcp=True) as server:
+        owns = not ray.is_initialized()
+        if owns:
+            ray.init(num_cpus=max(2, os.cpu_count() or 2), include_dashboard=False, log_to_driver=False,
+                     _temp_dir=os.environ.get("RAY_TMPDIR") or None)
+        try:
+            for env in envs:
+                feats = ("g",) if env == "pendulum" else (("friction",) if env != "halfcheetah" else ("mass_torso", "friction"))
+                from ..envs import get_spec
+
+                try:
+                    feats = get_spec(env).resolve_features(feats)
+                    pdir = _policy_dir(env, feats, work)
+                except Exception as exc:  # a policy for this env cannot be had: say so, not a number
+                    out["per_env"][env] = {"error": str(exc)}
+                    continue
+                budget = (4000 if env == "pendulum" else 2000) if quick else (40000 if env == "pendulum" else 10000)
+                pol, client, store, ident, cfgs = _setup_run(env, feats, arch, pdir, server.url, f"bench-{env}",
+                                                             num_envs)
+                res: dict = {"features": list(feats), "num_envs_per_actor": num_envs, "budget": budget}
+                # (a) raw random-action stepping, same layout: 1 process, and 2 processes in parallel
+                res["raw_steps_per_second_1"] = _raw_steps(env, num_envs, budget)
+                with mp.get_context("spawn").Pool(2) as pool:
+                    t0 = time.perf_counter()
+                    pool.map(_raw_worker, [(env, num_envs, budget // 2, s) for s in (0, 1)])
+                    res["raw_steps_per_second_2"] = budget / (time.perf_counter() - t0)
+                # (b) naive loop
+                res["naive_steps_per_second"] = _naive_steps(pol, ident, env, max(500, budget // 10))
+                # the real rollout actors (round 2: estimator of version 1 in the loop)
+                Remote = ray.remote(num_cpus=1)(RolloutWorker)
+                train_ctx = pol.train_contexts().values
+                for k in (1, 2):
+                    actors = [Remote.remote(c, server.url, train_ctx) for c in cfgs[:k]]
+                    ray.get([a.ready.remote() for a in actors])
+                    from ..rollout.worker import split_budget
+
+                    ray.get([a.collect.remote(2, 200) for a in actors])  # warm-up (imports, first batches)
+                    t0 = time.perf_counter()
+                    reps = ray.get([a.collect.remote(3 + k, s) for a, s in zip(actors, split_budget(budget, k))])
+                    dt = time.perf_counter() - t0
+                    res[f"steps_per_second_{k}"] = sum(r.steps for r in reps) / dt
+                    for a in actors:
+                        ray.kill(a)
+                res["scaling_2_vs_1"] = res["steps_per_second_2"] / res["steps_per_second_1"]
+                best = max((1, 2), key=lambda k: res[f"steps_per_second_{k}"])
+                res["best_actors"] = best
+                res["steps_per_second"] = res[f"steps_per_second_{best}"]
+                res["raw_steps_per_second"] = res[f"raw_steps_per_second_{best}"]
+                res["ratio_vs_raw"] = res["steps_per_second"] / res["raw_steps_per_second"]
+                res["ratio_vs_naive"] = res["steps_per_second"] / res["naive_steps_per_second"]
+                store.drop()
+                client.close()
+                out["per_env"][env] = res
+        finally:
+            if owns:
+                ray.shutdown()
+    p = out["per_env"].get("pendulum", {})
+    for k in ("steps_per_second", "raw_steps_per_second", "naive_steps_per_second", "ratio_vs_raw",
+              "ratio_vs_naive", "best_actors", "scaling_2_vs_1"):
+        if k in p:
+            out[k] = p[k]
+    return out
+
+
+def bench_learner(quick: bool = False, arch: str = "mlp-narrow") -> dict:
+    """``train_round`` against a bare loop on the same model, batch and data (same epochs).
+
+    Both are warmed up once, then alternated ``reps`` times; the medians are reported, so that a
+    burst of load on the shared machine does not land on one side only.
+    """
+    from ..estimator.features import HistoryLayout
+    from ..estimator.models import EstimatorSpec, build
+    from ..estimator.training import TrainConfig, make_example, train_round
+
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    layout = HistoryLayout(3, 1, 4, False)
+    n_traj = 100 if quick else 400
+    exs = [make_example(layout, rng.normal(size=(201, 3)).astype(np.float32),
+                        rng.normal(size=(200, 1)).astype(np.float32), rng.uniform(0.5, 1.5, size=1))
+           for _ in range(n_traj)]
+    epochs = 1 if quick else 3
+    reps = 3
+    cfg = TrainConfig.for_arch(arch, max_epochs=epochs, min_epochs=epochs, patience=epochs, val_fraction=0.0)
+    recurrent = arch in ("lstm", "gru")
+    if recurrent:
+        RX = torch.from_numpy(np.stack([e.x for e in exs]))
+        RY = torch.from_numpy(np.stack([e.y for e in exs]))
+    else:
+        X = torch.from_numpy(np.concatenate([e.x for e in exs]))
+        Y = torch.from_numpy(np.concatenate([np.broadcast_to(e.y, (len(e.x), 1)) for e in exs]).astype(np.float32))
+
+    def ours() -> float:
+        torch.manual_seed(0)
+        model = build(EstimatorSpec(arch, layout.input_dim, 1))
+        return train_round(model, recurrent, exs, [], cfg, 0).samples_per_second
+
+    def bare() -> float:
+        # the same minibatches of the same tensors, nothing else
+        torch.manual_seed(0)
+        model = build(EstimatorSpec(arch, layout.input_dim, 1))
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        gen = torch.Generator().manual_seed(0)
+        t0 = time.perf_counter()
+        n = 0
+        for _ in range(epochs):
+            if recurrent:
+                perm = torch.randperm(len(exs), generator=gen)
+                for i in range(0, len(exs), cfg.batch_size):
+                    idx = perm[i:i + cfg.batch_size]
+                    loss = ((model(RX[idx]) - RY[idx][:, None, :]) ** 2).mean()
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+                    n += len(idx) * RX.shape[1]
+            else:
+                perm = torch.randperm(X.shape[0], generator=gen)
+                for i in range(0, X.shape[0], cfg.batch_size):
+                    idx = perm[i:i + cfg.batch_size]
+                    loss = torch.nn.functional.mse_loss(model(X[idx]), Y[idx])
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+                    n += len(idx)
+        return n / (time.perf_counter() - t0)
+
+    ours(), bare()  # warm-up: lazy initialisation, allocator
+    o, b = [], []
+    for _ in range(reps):
+        o.append(ours())
+        b.append(bare())
+    mo, mb = float(np.median(o)), float(np.median(b))
+    return {"arch": arch, "samples_per_second": mo, "bare_samples_per_second": mb, "ratio_vs_bare": mo / mb,
+            "repetitions": reps, "epochs": epochs, "batch_size": cfg.batch_size,
+            "samples_per_repetition": sum(len(e.x) for e in exs) * epochs}
+
+
+def bench_store(quick: bool = False) -> dict:
+    from ..store.bench import run_store_bench
+
+    return run_store_bench(quick)
+
+
+def bench_run(quick: bool = False) -> dict:
+    """The default demo experiment end to end (``--quick``: 2 rounds x 4,000 steps, 10 contexts per set)."""
+    from .config import RunConfig
+    from .coordinator import Run
+
+    cfg = RunConfig() if not quick else RunConfig(rounds=2, samples_per_round=4000, eval_contexts_per_set=10)
+    out = Path(tempfile.mkdtemp(prefix="fg-bench-run-"))
+    t0 = time.perf_counter()
+    res = Run(cfg, out).execute()
+    total = time.perf_counter() - t0
+    d = {"seconds": total, **{k: float(v) for k, v in res["phase_seconds"].items()},
+         "rounds": cfg.rounds, "samples_per_round": cfg.samples_per_round,
+         "eval_contexts_per_set": res["eval_protocol"]["contexts_per_set"],
+         "robustness_gap": res["robustness_gap"]["mean"], "baseline_gap": res["baseline"]["robustness_gap"]["mean"]}
+    d["other"] = total - sum(float(v) for v in res["phase_seconds"].values())
+    return d
+
+
+PARTS = {"rollout": bench_rollout, "learner": bench_learner, "store": bench_store, "run": bench_run}
+
+
+def run_bench(which: str, quick: bool) -> dict:
+    if which == "all":
+        return {k: f(quick) for k, f in PARTS.items()}
+    return {which: PARTS[which](quick)}

@@ -50,6 +50,10 @@ def run_id():
     return "t-" + uuid.uuid4().hex[:10]
 
 
+def payload_keys(client, store) -> int:
+    return sum(1 for _ in client.scan_iter(match=store.keys.prefix + "t:*", count=1000))
+
+
 def new_store(client, run_id, seed=0, template=None, **kw) -> TrajectoryStore:
     s = TrajectoryStore(client, run_id, seed=seed, **kw)
     s.declare_schema(TrajectorySchema.of(template or make_trajectory(run_id)))
@@ -167,7 +171,7 @@ def test_schema_refusal_stores_nothing(client, run_id):
                 make_trajectory(run_id, 1, 9, 9, discrete=True), make_trajectory(run_id, 1, 9, 9, env="Acrobot-v1")):
         with pytest.raises(SchemaError, match="r1-a9-e9"):
             s.add(good + [bad])
-    assert s.count() == 0 and client.hlen(s.keys.traj) == 0 and s.count_steps() == 0
+    assert s.count() == 0 and payload_keys(client, s) == 0 and s.count_steps() == 0
 
 
 def test_corrupt_entries_are_skipped_counted_and_the_round_goes_on(client, run_id, tmp_path):
@@ -186,10 +190,10 @@ def test_corrupt_entries_are_skipped_counted_and_the_round_goes_on(client, run_i
                batch[2].id: pickle.dumps(Evil()), batch[3].id: encode(wrong_schema),
                batch[4].id: encode(batch[5])}  # a valid trajectory under another id's key
     for tid, raw in planted.items():
-        client.hset(s.keys.traj, tid, raw)
+        client.set(s.keys.payload(tid), raw)
     got = s.read()
     assert len(got) == 25 and s.skipped_corrupt == 5
-    assert sorted(s.corrupt_keys) == sorted(f"{s.keys.traj}[{tid}]" for tid in planted)
+    assert sorted(s.corrupt_keys) == sorted(s.keys.payload(tid) for tid in planted)
     assert not marker.exists()
     assert s.stats()["corrupt_entries_seen"] == 5
     assert len(s.training_set(1, Deletion.random(0.5))) == 25
@@ -326,7 +330,7 @@ def test_end_round_is_idempotent_and_refuses_inconsistent_calls(client, run_id):
     n = s.count()
     assert s.add([gone, kept, late]) == 0
     assert gone.id not in s.ids() and late.id not in s.ids() and s.read([kept.id]) == [kept]
-    assert client.hlen(s.keys.traj) == s.count() == n
+    assert payload_keys(client, s) == s.count() == n
     assert s.stats()["refused_late_writes"] == 2
 
 
@@ -414,7 +418,7 @@ def test_stats_and_cli_json(server, client, run_id):
     assert st["trajectories"] == 50 and st["steps"] == 30 * 5 + 20 * 3
     assert st["by_origin_round"] == {"1": {"trajectories": 30, "steps": 150}, "2": {"trajectories": 20, "steps": 60}}
     assert st["deleted_total"] == 10 and st["rounds_ended"][0]["deleted"] == 10
-    payload = sum(len(client.hget(s.keys.traj, i)) for i in s.ids())
+    payload = sum(len(client.get(s.keys.payload(i))) for i in s.ids())
     assert payload <= st["memory"]["trajectories_bytes_estimate"] < 10 * payload + 10_000
 
     env = {**os.environ, "FORGETFUL_REDIS_URL": ""}
@@ -446,7 +450,7 @@ def test_full_store_with_noeviction_fails_loudly_and_stays_consistent(run_id):
                 stored += s.add(batch)
         assert stored > 0
         assert s.count() == stored == len(s.read()) == sum(s.count_by_round().values())
-        assert s.skipped_corrupt == 0 and c.hlen(s.keys.traj) == stored
+        assert s.skipped_corrupt == 0 and payload_keys(c, s) == stored
 
 
 def test_server_restart_with_aof_loses_nothing_acknowledged(run_id):

@@ -44,6 +44,10 @@ def envs_cmd(as_json: bool = typer.Option(False, "--json", help="Print JSON inst
 # Sub-command registration: each room keeps its own commands; they are attached here.
 # (keep this marker line: helpers add registrations below it)
 # -- registrations --
+from .experiments.cli import report_cmd, sweep_cmd  # noqa: E402
+
+app.command("sweep")(sweep_cmd)
+app.command("report")(report_cmd)
 from .store.cli import app as _store_app  # noqa: E402
 
 app.add_typer(_store_app, name="store")
@@ -64,6 +68,9 @@ def main() -> None:
     except ForgetfulError as e:
         typer.echo(f"error: {e}", err=True)
         sys.exit(2)
+    except KeyboardInterrupt:
+        typer.echo("interrupted: stopped cleanly (a run continues with `forgetful run --resume DIR`)", err=True)
+        sys.exit(130)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ import numpy as np
 from ..errors import ForgetfulError
 
 SB3_ALGOS = ("ppo", "ddpg", "td3", "sac", "dqn")
-BRAX_ALGOS = ("brax-ppo", "brax-sac")
+BRAX_ALGOS = ("brax-ppo",)
 
 ACTIVATIONS = ("relu", "tanh", "elu", "leaky_relu")
 

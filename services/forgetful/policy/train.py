@@ -37,7 +37,7 @@ class PolicyConfig:
         features: the varied context features (``"g,l"`` or a tuple), in observation order.
         out: the artifact folder to write (created; an existing manifest there is refused unless
             ``overwrite``).
-        algo: ``ppo``, ``ddpg``, ``td3``, ``sac``, ``dqn`` (SB3) or ``brax-ppo``/``brax-sac``;
+        algo: ``ppo``, ``ddpg``, ``td3``, ``sac``, ``dqn`` (SB3) or ``brax-ppo`` (Brax);
             ``None`` picks the environment's reference algorithm.
         steps: environment steps; ``None`` is the rl-zoo budget times ``2F + 1`` (the paper's).
         seed: seeds the training contexts, the networks, the env copies and the context draws.

@@ -247,8 +247,7 @@ class RolloutWorker:
             ti = t[a]
             act_buf[a, ti] = actions[a]
             est_buf[a, ti] = feed[a]
-            nobs, rew, term, trunc, _ = self.venv.step(actions)
-            nobs = np.asarray(nobs, np.float32).reshape(n, obs_dim)
+            nobs, rew, term, trunc = self._step(a, actions, obs)
             rew_buf[a, ti] = np.asarray(rew, np.float32)[a]
             t[a] += 1
             obs_buf[a, t[a]] = nobs[a]
@@ -265,6 +264,27 @@ class RolloutWorker:
         return CollectReport(actor=cfg.actor, round=round_, weights_version=0 if use_true else self.version,
                              trajectories=len(ids), steps=steps_total, new_trajectories=new,
                              seconds=time.perf_counter() - t0, ids=ids)
+
+    def _step(self, active_idx: np.ndarray, actions: np.ndarray, obs: np.ndarray):
+        """Step the copies in ``active_idx``; idle copies (no budget left) are not stepped.
+
+        gymnasium copies are stepped one by one (what ``SyncVectorEnv.step`` does inside, minus the
+        idle ones); a Brax batch is stepped whole (one vmapped call either way).
+        """
+        n = self.cfg.num_envs
+        if not hasattr(self.venv, "envs"):
+            o, r, te, tr, _ = self.venv.step(actions)
+            return np.asarray(o, np.float32).reshape(n, -1), np.asarray(r), np.asarray(te, bool), np.asarray(tr, bool)
+        nobs = obs.copy()
+        rew = np.zeros(n, np.float64)
+        term = np.zeros(n, bool)
+        trunc = np.zeros(n, bool)
+        envs = self.venv.envs
+        for i in active_idx:
+            o, r, te, tr, _ = envs[i].step(actions[i])
+            nobs[i] = o
+            rew[i], term[i], trunc[i] = r, te, tr
+        return nobs, rew, term, trunc
 
     def close(self) -> None:
         try:

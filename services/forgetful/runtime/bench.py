@@ -96,9 +96,14 @@ def _raw_steps(env: str, num_envs: int, steps: int, seed: int = 0) -> float:
     return n / dt
 
 
-def _raw_worker(args) -> float:
+def _raw_worker(args) -> tuple[int, float, float]:
+    """(steps, start, end) of one process's random-action stepping (process start-up excluded)."""
     torch.set_num_threads(1)
-    return _raw_steps(*args)
+    env, num_envs, steps, seed = args
+    _raw_steps(env, num_envs, num_envs * 4, seed)  # warm-up: imports, first allocations
+    t0 = time.time()
+    rate = _raw_steps(env, num_envs, steps, seed)
+    return steps, t0, t0 + steps / rate
 
 
 def _naive_steps(pol, ident, env: str, steps: int) -> float:
@@ -166,9 +171,10 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                 # (a) raw random-action stepping, same layout: 1 process, and 2 processes in parallel
                 res["raw_steps_per_second_1"] = _raw_steps(env, num_envs, budget)
                 with mp.get_context("spawn").Pool(2) as pool:
-                    t0 = time.perf_counter()
-                    pool.map(_raw_worker, [(env, num_envs, budget // 2, s) for s in (0, 1)])
-                    res["raw_steps_per_second_2"] = budget / (time.perf_counter() - t0)
+                    parts = pool.map(_raw_worker, [(env, num_envs, budget // 2, s) for s in (0, 1)])
+                # both processes' steps over the span from the first start to the last end
+                res["raw_steps_per_second_2"] = sum(p[0] for p in parts) / (
+                    max(p[2] for p in parts) - min(p[1] for p in parts))
                 # (b) naive loop
                 res["naive_steps_per_second"] = _naive_steps(pol, ident, env, max(500, budget // 10))
                 # the real rollout actors (round 2: estimator of version 1 in the loop)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 from pathlib import Path
 
 import typer
@@ -32,6 +34,9 @@ def run_cmd(
     run_id: str = typer.Option("", help="Store namespace (default: derived from the settings)."),
     resume: Path = typer.Option(None, help="Continue the interrupted run in this folder."),
     out: Path = typer.Option(None, help="Output folder for result.json."),
+    appendfsync: str = typer.Option("", help="AOF fsync of the embedded Redis: always (no acknowledged write "
+                                    "lost on a crash), everysec (default; up to ~1 s) or no; with --redis, "
+                                    "the server must already use it. Also $FORGETFUL_REDIS_APPENDFSYNC."),
     quiet: bool = typer.Option(False, help="No progress display."),
 ) -> None:
     """Train a context estimator over rounds with data deletion, evaluate it, write DIR/result.json."""
@@ -41,6 +46,13 @@ def run_cmd(
     from .coordinator import Run
 
     console = Console(stderr=True)
+    if appendfsync:
+        from ..store.server import APPENDFSYNC_CHOICES
+        from .coordinator import APPENDFSYNC_ENV
+
+        if appendfsync not in APPENDFSYNC_CHOICES:
+            raise ForgetfulError(f"--appendfsync {appendfsync!r} is not one of {', '.join(APPENDFSYNC_CHOICES)}")
+        os.environ[APPENDFSYNC_ENV] = appendfsync
 
     def progress(msg: str) -> None:
         if not quiet:
@@ -61,7 +73,19 @@ def run_cmd(
                         eval_contexts_per_set=eval_contexts, max_epochs=max_epochs, redis=redis,
                         ray_address=ray_address, metrics_port=metrics_port, run_id=run_id)
         job = Run(cfg, out, progress)
-    res = job.execute()
+    # SIGTERM (docker stop, kill, a scheduler) stops the run like Ctrl-C: the current phase is
+    # abandoned, actors and the local cluster are shut down, state.json keeps the completed rounds.
+    previous = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    try:
+        res = job.execute()
+    except KeyboardInterrupt:
+        done = _completed_rounds(job.out)
+        typer.echo(f"interrupted after {done} completed round(s); continue with: forgetful run --resume "
+                   f"{job.out}" + ("" if job.cfg.redis or os.environ.get("FORGETFUL_REDIS_URL") else
+                                   " --redis URL (this run's embedded Redis is gone: rerun it)"), err=True)
+        raise typer.Exit(130) from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     gap, base = res["robustness_gap"], res["baseline"]["robustness_gap"]
     mg, bmg = res["mean_gap"], res["baseline"]["mean_gap"]
     typer.echo(f"robustness gap {gap['mean']:.3f} ± {gap['std']:.3f} (default-context baseline "
@@ -109,3 +133,14 @@ def bench_cmd(
                     typer.echo(f"  {k}.{k2}: {v2}")
             else:
                 typer.echo(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
+
+
+def _sigterm_as_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def _completed_rounds(out: Path) -> int:
+    try:
+        return len(json.loads((Path(out) / "state.json").read_text()).get("completed_rounds", []))
+    except (OSError, ValueError):
+        return 0

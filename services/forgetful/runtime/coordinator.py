@@ -95,6 +95,22 @@ def _ray_init(cfg: RunConfig):
     return ray, True
 
 
+def _durability(client) -> dict:
+    """The server's AOF settings (None where CONFIG is not permitted), recorded in result.json:
+    they decide what a Redis crash can lose (docs/reliability.md)."""
+    import redis
+
+    out = {"appendonly": None, "appendfsync": None}
+    try:
+        got = client.config_get("append*")
+        for k in out:
+            v = got.get(k.encode(), got.get(k))
+            out[k] = v.decode() if isinstance(v, bytes) else v
+    except redis.exceptions.ResponseError:  # CONFIG renamed or not granted to this ACL user
+        pass
+    return out
+
+
 class Run:
     """One run, start to finish (or from where a previous attempt stopped)."""
 
@@ -117,6 +133,9 @@ class Run:
             raise ForgetfulError("--resume: the settings given change the run's identity; drop them")
         run.state = state
         run.state["config"] = run.cfg.to_dict()
+        # The store may hold part of a round the previous attempt did not finish: that is expected
+        # (collection is deterministic and writes are idempotent), not a clash with another run.
+        run.state["resumed_from_store"] = True
         return run
 
     # -- main ------------------------------------------------------------------------------------
@@ -140,13 +159,22 @@ class Run:
         with ExitStack() as stack:
             embedded_opts = None
             if not (cfg.redis or os.environ.get("FORGETFUL_REDIS_URL")):
-                embedded_opts = {"appendonly": True, "tcp": True}
+                fsync = os.environ.get(APPENDFSYNC_ENV) or "everysec"
+                embedded_opts = {"appendonly": True, "tcp": True, "appendfsync": fsync}
             client, embedded = connect(cfg.redis or None, embedded_options=embedded_opts)
             if embedded is not None:
                 stack.callback(embedded.stop)
             stack.callback(client.close)
             redis_url = embedded.url if embedded is not None else (cfg.redis or os.environ["FORGETFUL_REDIS_URL"])
             store = TrajectoryStore(client, cfg.run_id, seed=cfg.seed)
+            self.state["store_durability"] = durability = _durability(client)
+            want = os.environ.get(APPENDFSYNC_ENV)
+            if embedded is None and want and durability.get("appendfsync") not in (None, want):
+                raise ForgetfulError(
+                    f"{APPENDFSYNC_ENV}={want} (--appendfsync) asks for appendfsync {want!r}, but the Redis at "
+                    f"the given URL runs appendonly={durability.get('appendonly')} appendfsync="
+                    f"{durability.get('appendfsync')}; configure the server (CONFIG SET appendonly yes; "
+                    f"CONFIG SET appendfsync {want}) or drop the option")
             store.declare_schema(TrajectorySchema(
                 env=cfg.env, features=cfg.features, obs_shape=(int(policy.state_dim),), obs_dtype="float32",
                 action_shape=() if policy.discrete else tuple(policy.action_space.shape),
@@ -174,30 +202,45 @@ class Run:
             tcfg = TrainConfig.for_arch(cfg.estimator, seed=cfg.seed,
                                         **({"max_epochs": cfg.max_epochs} if cfg.max_epochs else {}))
             deletion = cfg.deletion_value
+            # Ray restarts a dead actor (max_restarts) and re-sends its unfinished call
+            # (max_task_retries); both are safe because collection is deterministic per (seed,
+            # round, actor) with idempotent writes, and the learner re-trains from the last
+            # published version. Past those budgets the coordinator replaces the actor itself.
             RemoteWorker = ray.remote(num_cpus=1, max_restarts=3, max_task_retries=3)(RolloutWorker)
             RemoteLearner = ray.remote(num_cpus=1, max_restarts=3, max_task_retries=3)(Learner)
-            workers = [RemoteWorker.remote(
-                WorkerConfig(run_id=cfg.run_id, actor=a, env=cfg.env, features=cfg.features,
-                             policy_dir=str(policy_dir), estimator=cfg.estimator, history=cfg.history,
-                             num_envs=cfg.envs_per_actor, seed=cfg.seed), redis_url, train_ctx)
-                for a in range(cfg.actors)]
-            learner = RemoteLearner.remote(LearnerConfig(run_id=cfg.run_id, seed=cfg.seed, deletion=deletion,
-                                                         train=tcfg), ident, redis_url)
-            self.workers, self.learner = workers, learner
-            ray.get([w.ready.remote() for w in workers])  # start-up is not collection time
+
+            def new_worker(a: int):
+                return RemoteWorker.remote(
+                    WorkerConfig(run_id=cfg.run_id, actor=a, env=cfg.env, features=cfg.features,
+                                 policy_dir=str(policy_dir), estimator=cfg.estimator, history=cfg.history,
+                                 num_envs=cfg.envs_per_actor, seed=cfg.seed), redis_url, train_ctx)
+
+            def new_learner():
+                return RemoteLearner.remote(LearnerConfig(run_id=cfg.run_id, seed=cfg.seed, deletion=deletion,
+                                                          train=tcfg), ident, redis_url)
+
+            self._guard = _FaultGuard(self, redis_url, new_worker, new_learner)
+            self.workers = [new_worker(a) for a in range(cfg.actors)]
+            self.learner = new_learner()
+            guard = self._guard
+            guard.call(0, "start", lambda: ray.get([w.ready.remote() for w in self.workers]))  # not collection time
             shares = split_budget(cfg.samples_per_round, cfg.actors)
             table = WeightsTable(store)
-            collect_s = collect_steps = 0.0
-            learner_samples = learner_s = 0.0
+            pids = guard.pids()
+            _write_json(self.out / STATE_FILE, self.state)  # resumable from the first round on
 
             for r in range(1, cfg.rounds + 1):
                 if r in completed:
                     continue
+                guard.begin_round()
+                guard.call(r, "check", lambda: self._check_progress(r, store, table))
                 metrics.round_started(r)
                 self.progress(f"round {r}/{cfg.rounds}: collect {cfg.samples_per_round} steps")
                 t0 = time.perf_counter()
                 with metrics.phase("collect"):
-                    reports = ray.get([w.collect.remote(r, s) for w, s in zip(workers, shares)])
+                    reports = guard.call(r, "collect", lambda: ray.get(
+                        [w.collect.remote(r, s) for w, s in zip(self.workers, shares)]))
+                    reports = guard.call(r, "collect", lambda: self._verify_collect(r, store, reports))
                 tc = time.perf_counter() - t0
                 steps = sum(x.steps for x in reports)
                 ntraj = sum(x.trajectories for x in reports)
@@ -205,8 +248,6 @@ class Run:
                 if steps != cfg.samples_per_round or len(set(ids)) != len(ids):
                     raise ForgetfulError(f"round {r} collected {steps} steps in {len(ids)} trajectories "
                                          f"({len(set(ids))} distinct ids); expected exactly {cfg.samples_per_round}")
-                collect_s += tc
-                collect_steps += steps
                 metrics.trajectories_written(sum(x.new_trajectories for x in reports), steps)
                 metrics.policy_lag([r - 1 - x.weights_version for x in reports for _ in range(x.trajectories)])
                 metrics.rollout_throughput(steps / tc if tc > 0 else 0.0)
@@ -214,28 +255,25 @@ class Run:
                 self.progress(f"round {r}/{cfg.rounds}: train {cfg.estimator}")
                 t1 = time.perf_counter()
                 with metrics.phase("train"):
-                    tr = ray.get(learner.train.remote(r))
-                if tr.get("skipped"):
-                    tr = self._previous_report(r) or tr
+                    tr = guard.call(r, "train", lambda: self._train(r, store, table))
                 metrics.observe_phase("publish", float(tr.get("publish_seconds", 0.0)))
                 if "train_loss" in tr:
                     metrics.losses(tr["train_loss"], tr.get("val_loss"))
-                    learner_samples += tr.get("samples_per_second", 0.0) * tr.get("train_seconds", 0.0)
-                    learner_s += tr.get("train_seconds", 0.0)
                     metrics.learner_throughput(tr.get("samples_per_second", 0.0))
-                    metrics.store_composition(tr["store_by_origin_round"])
-                if table.latest_version() != r:
-                    raise ForgetfulError(f"after round {r} the latest weights version is {table.latest_version()}")
+                    metrics.store_composition({int(k): v for k, v in tr["store_by_origin_round"].items()})
                 metrics.weights_version(r)
                 tt = time.perf_counter() - t1
 
                 self.progress(f"round {r}/{cfg.rounds}: delete ({deletion})")
                 t2 = time.perf_counter()
                 with metrics.phase("delete"):
-                    dl = store.end_round(r, deletion)
+                    dl = guard.call(r, "delete", lambda: store.end_round(r, deletion))
                 td = time.perf_counter() - t2
                 metrics.trajectories_deleted(dl.deleted)
-                metrics.store_composition(store.count_by_round())
+                metrics.store_composition(guard.call(r, "delete", store.count_by_round))
+                now = guard.pids()
+                restarted = sum(1 for h, p in now.items() if h in pids and pids[h] != p)
+                pids = now
                 entry = {
                     "round": r, "collected_trajectories": ntraj, "collected_steps": steps,
                     "store_trajectories": tr.get("store_trajectories"),
@@ -251,6 +289,7 @@ class Run:
                     "rollout_env_steps_per_second": steps / tc if tc > 0 else 0.0,
                     "learner_samples_per_second": tr.get("samples_per_second"),
                     "corrupt_skipped": tr.get("corrupt_skipped", 0),
+                    "faults": {**guard.round_faults, "restarted_actors": restarted},
                 }
                 self.state["rounds"] = [e for e in self.state["rounds"] if e["round"] != r] + [entry]
                 self.state["completed_rounds"] = sorted(set(self.state["completed_rounds"]) | {r})
@@ -260,14 +299,14 @@ class Run:
             self.progress("evaluate")
             t3 = time.perf_counter()
             with metrics.phase("evaluate"):
-                evaluation = evaluate_run(policy, cfg, table, ident)
+                evaluation = guard.call(cfg.rounds, "evaluate", lambda: evaluate_run(policy, cfg, table, ident))
             te = time.perf_counter() - t3
             metrics.robustness_gap(evaluation["robustness_gap"]["mean"],
                                    evaluation["baseline"]["robustness_gap"]["mean"])
             metrics.run_finished()
-            for w in workers:
+            for w in self.workers:
                 ray.kill(w)
-            ray.kill(learner)
+            ray.kill(self.learner)
 
         rounds = sorted(self.state["rounds"], key=lambda e: e["round"])
         total_collect_s = sum(e["phase_seconds"]["collect"] for e in rounds)
@@ -296,16 +335,285 @@ class Run:
             },
             "seconds": time.perf_counter() - t_start,
             "versions": package_versions(),
+            "store_durability": self.state.get("store_durability"),
             "seed": cfg.seed,
         }
         _write_json(self.out / RESULT_FILE, result)
         return result
+
+    # -- phases with their consistency checks ----------------------------------------------------
+    def _check_progress(self, r: int, store, table) -> None:
+        """Before round ``r``: the store must have finished round ``r - 1`` (weights and boundary).
+
+        Both can only be missing when Redis lost acknowledged writes (a crash inside the window of
+        ``appendfsync everysec``/``no``) or the store was changed behind the run's back; going on
+        would silently train or delete on the wrong data, so this stops with what to do.
+        """
+        if r == 1:
+            return
+        latest = table.latest_version()
+        ended = max((e.round for e in store.round_reports()), default=0)
+        if latest < r - 1 or ended < r - 1:
+            raise ForgetfulError(
+                f"round {r}: the store has weights version {latest} and last ended round {ended}, but round "
+                f"{r - 1} was completed (Redis lost acknowledged writes: a crash with appendfsync other than "
+                f"'always'?); rerun into a new --out, or set {APPENDFSYNC_ENV}=always / --appendfsync always")
+
+    def _verify_collect(self, r: int, store, reports) -> list:
+        """The store must hold every trajectory the actors acknowledged for round ``r``.
+
+        A Redis crash inside its fsync window can lose acknowledged writes; collection is
+        deterministic and idempotent, so the missing ones are simply collected again (bounded).
+        A round whose boundary is already recorded (a resumed run) has had its deletion applied
+        and is not compared.
+        """
+        if any(e.round == r for e in store.round_reports()):
+            return reports
+        for attempt in range(1, COLLECT_ATTEMPTS + 1):
+            want = len({i for x in reports for i in x.ids})
+            have = int(store.count_by_round().get(r, 0))
+            if have == want:
+                return reports
+            if attempt == COLLECT_ATTEMPTS:
+                break
+            log.warning("round %d: the store holds %d of the %d trajectories the actors wrote (acknowledged "
+                        "writes lost by a Redis restart?); collecting the round again (attempt %d of %d)",
+                        r, have, want, attempt + 1, COLLECT_ATTEMPTS)
+            self._guard.round_faults["recollected"] += 1
+            import ray
+
+            shares = [x.steps for x in reports]
+            reports = ray.get([w.collect.remote(r, s) for w, s in zip(self.workers, shares)])
+        raise ForgetfulError(f"round {r}: the store holds {have} trajectories of the round, the actors wrote "
+                             f"{want}, even after collecting again")
+
+    def _train(self, r: int, store, table) -> dict:
+        """Train round ``r`` (once: a learner that already published ``r`` skips) and return its report.
+
+        The report is kept beside the weights so that a resumed run (or a retried call after a
+        learner restart) reports the round as the first attempt measured it.
+        """
+        import ray
+
+        tr = ray.get(self.learner.train.remote(r))
+        if table.latest_version() < r:
+            # The learner published r, but Redis lost it (fsync window): restart the learner, which
+            # warm-starts from the version that survived, and train the round again.
+            log.warning("round %d: weights version %d is not in the store after training (lost by a Redis "
+                        "restart?); restarting the learner and training again", r, r)
+            self._guard.round_faults["retrained"] += 1
+            ray.kill(self.learner, no_restart=False)
+            tr = ray.get(self.learner.train.remote(r))
+        if table.latest_version() != r:
+            raise ForgetfulError(f"after round {r} the latest weights version is {table.latest_version()}")
+        key = f"coordinator:round:{r}:train"
+        if tr.get("skipped"):
+            raw = store.get_meta(key)
+            if raw is not None:
+                tr = {**json.loads(raw), "skipped": True}
+            else:
+                tr = {**(self._previous_report(r) or {}), **tr}
+        else:
+            store.put_meta(key, json.dumps(tr, default=_jsonable).encode())
+        return tr
 
     def _previous_report(self, r: int) -> dict | None:
         for e in self.state.get("rounds", []):
             if e["round"] == r:
                 return {k: e[k] for k in ("train_loss", "val_loss", "epochs") if k in e}
         return None
+
+
+#: Environment variable: appendfsync of the embedded Redis (``always``: no acknowledged write is
+#: ever lost; ``everysec``, the default: up to about one second of writes on a crash; ``no``).
+APPENDFSYNC_ENV = "FORGETFUL_REDIS_APPENDFSYNC"
+#: Environment variable: how long (seconds) the coordinator waits in all for an unreachable Redis
+#: to come back before it stops the run (default 120); each attempt is logged.
+REDIS_WAIT_ENV = "FORGETFUL_REDIS_WAIT_S"
+#: Attempts of one phase after Redis outages or actor deaths (the first try included).
+PHASE_ATTEMPTS = 4
+#: Collections of one round when the store lost acknowledged writes (the first included).
+COLLECT_ATTEMPTS = 3
+#: Replacements of dead actors in one run (beyond Ray's own restarts of each).
+MAX_REPLACEMENTS = 4
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def _root_cause(e: BaseException) -> BaseException:
+    """The exception raised inside an actor (Ray wraps it), else ``e`` itself."""
+    try:
+        from ray.exceptions import RayTaskError
+    except ImportError:  # pragma: no cover - Ray is a dependency
+        return e
+    seen = 0
+    while isinstance(e, RayTaskError) and getattr(e, "cause", None) is not None and seen < 8:
+        e, seen = e.cause, seen + 1
+    return e
+
+
+def _kind(e: BaseException) -> str:
+    import redis
+
+    try:
+        from ray.exceptions import GetTimeoutError, RayActorError
+    except ImportError:  # pragma: no cover
+        RayActorError = GetTimeoutError = ()  # type: ignore[assignment]
+    text = str(e)
+    if isinstance(e, redis.exceptions.OutOfMemoryError) or "OOM command not allowed" in text \
+            or "out of memory" in text:
+        return "oom"
+    if isinstance(e, (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)):
+        return "redis"
+    if isinstance(e, (RayActorError, GetTimeoutError)):
+        return "actor"
+    if isinstance(e, ForgetfulError):
+        return "refused"
+    return "bug"
+
+
+class _FaultGuard:
+    """Runs the coordinator's phases with bounded, logged handling of faults.
+
+    * Redis unreachable (a restart, a network cut) after the clients' own retries: wait for it
+      (pinging with backoff, every attempt logged, at most ``$FORGETFUL_REDIS_WAIT_S`` seconds in
+      all, default 120), then run the phase again. Phases are idempotent, so a re-run adds nothing.
+    * An actor dead beyond Ray's restarts: replace it with a new one of the same configuration
+      (at most ``MAX_REPLACEMENTS`` per run) and run the phase again.
+    * Out of memory under ``noeviction``, or a refusal (a ForgetfulError inside an actor): stop the
+      run with one line naming the round, the phase and the cause; nothing is retried.
+    Anything else is a bug and keeps its traceback.
+    """
+
+    def __init__(self, run: "Run", redis_url: str, new_worker, new_learner):
+        from ..store import redact_url
+
+        self.run = run
+        self.redis_url = redis_url
+        self.shown = redact_url(redis_url)
+        self.new_worker, self.new_learner = new_worker, new_learner
+        self.replaced = 0
+        self.wait_s = float(os.environ.get(REDIS_WAIT_ENV, "120"))
+        self.round_faults: dict = {}
+        self.begin_round()
+
+    def begin_round(self) -> None:
+        self.round_faults = {"redis_waits": 0, "replaced_actors": 0, "phase_retries": 0, "recollected": 0,
+                             "retrained": 0}
+
+    def call(self, r: int, phase: str, fn):
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                return fn()
+            except KeyboardInterrupt:
+                raise
+            except Exception as exc:  # noqa: BLE001 - classified below; bugs are re-raised as they are
+                cause = _root_cause(exc)
+                kind = _kind(cause)
+                where = f"round {r} {phase}" if r else phase
+                if kind == "bug":
+                    raise
+                if kind == "oom":
+                    raise ForgetfulError(
+                        f"{where}: Redis at {self.shown} is full (maxmemory reached with noeviction; nothing "
+                        f"was evicted, the batch was not stored): {_one_line(cause)}; raise maxmemory or free "
+                        f"space, then forgetful run --resume {self.run.out}") from None
+                if kind == "refused":
+                    raise ForgetfulError(f"{where}: {_one_line(cause)}") from None
+                if attempt >= PHASE_ATTEMPTS:
+                    raise ForgetfulError(
+                        f"{where}: gave up after {attempt} attempts ({type(cause).__name__}: {_one_line(cause)}); "
+                        f"the run can continue with forgetful run --resume {self.run.out}") from None
+                self.round_faults["phase_retries"] += 1
+                log.warning("%s failed (%s: %s); attempt %d of %d", where, type(cause).__name__,
+                            _one_line(cause)[:300], attempt + 1, PHASE_ATTEMPTS)
+                if kind == "redis":
+                    self.wait_for_redis(where)
+                else:
+                    self.replace_dead(where)
+
+    def wait_for_redis(self, where: str) -> None:
+        """Block until Redis answers a PING again; ForgetfulError after ``wait_s`` seconds."""
+        import redis
+
+        from ..store.server import client_options
+
+        deadline = time.monotonic() + self.wait_s
+        delay, n = 0.25, 0
+        while True:
+            n += 1
+            self.round_faults["redis_waits"] += 1
+            try:
+                c = redis.Redis.from_url(self.redis_url, **client_options(0),
+                                         **self._auth())
+                try:
+                    c.ping()
+                    log.warning("%s: Redis at %s answers again (after %d checks)", where, self.shown, n)
+                    return
+                finally:
+                    c.close()
+            except (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError, OSError) as e:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise ForgetfulError(f"{where}: Redis at {self.shown} unreachable for {self.wait_s:g} s "
+                                         f"({_one_line(e)}); start it again and run forgetful run --resume "
+                                         f"{self.run.out}") from None
+                log.warning("%s: waiting for Redis at %s (check %d, %s; %.0f s left)", where, self.shown, n,
+                            type(e).__name__, left)
+                time.sleep(min(delay, max(left, 0.0)))
+                delay = min(delay * 2, 5.0)
+
+    def _auth(self) -> dict:
+        from ..store.server import PASSWORD_ENV
+
+        pw = os.environ.get(PASSWORD_ENV)
+        return {"password": pw} if pw and "@" not in self.redis_url else {}
+
+    def replace_dead(self, where: str) -> None:
+        """Replace every actor that no longer answers (bounded per run)."""
+        import ray
+        from ray.exceptions import GetTimeoutError, RayActorError
+
+        def alive(h) -> bool:
+            try:
+                ray.get(h.__ray_call__.remote(_actor_pid), timeout=120)
+                return True
+            except (RayActorError, GetTimeoutError):
+                return False
+
+        for i, w in enumerate(self.run.workers):
+            if not alive(w):
+                self._count_replacement(where, f"rollout actor {i}")
+                self.run.workers[i] = self.new_worker(i)
+                ray.get(self.run.workers[i].ready.remote())
+        if not alive(self.run.learner):
+            self._count_replacement(where, "learner")
+            self.run.learner = self.new_learner()
+
+    def _count_replacement(self, where: str, what: str) -> None:
+        self.replaced += 1
+        self.round_faults["replaced_actors"] += 1
+        if self.replaced > MAX_REPLACEMENTS:
+            raise ForgetfulError(f"{where}: {what} died again after {MAX_REPLACEMENTS} replacements; stopping "
+                                 f"(continue with forgetful run --resume {self.run.out})")
+        log.warning("%s: %s is dead beyond its restarts; replacing it (%d of %d)", where, what, self.replaced,
+                    MAX_REPLACEMENTS)
+
+    def pids(self) -> dict:
+        """{actor handle id: process id} of every actor; a changed pid means Ray restarted it."""
+        import ray
+
+        handles = [*self.run.workers, self.run.learner]
+        got = ray.get([h.__ray_call__.remote(_actor_pid) for h in handles])
+        return {h._actor_id.hex(): p for h, p in zip(handles, got)}
+
+
+def _actor_pid(_self) -> int:
+    return os.getpid()
 
 
 def evaluate_run(policy, cfg: RunConfig, table, ident) -> dict:

@@ -4,16 +4,17 @@ keys share the hash tag ``{run_id}``, so they run unchanged on a single server o
 The index is one sorted set whose score packs origin round and length: ``round * 2**21 + steps``
 (exact in a double for rounds below 2**31 and T below 2**21). A boundary therefore learns the
 round and the step count of every trajectory it deletes from the same ZRANGE that finds it, and
-removes exactly two entries per trajectory (index member, payload field) - nothing per-trajectory
-is kept anywhere else.
+removes exactly two things per trajectory (index member, payload key) - nothing per-trajectory is
+kept anywhere else.
 """
 
-# Index the trajectories whose payloads the same pipeline has just written (HSETs before this
+# Index the trajectories whose payloads the same pipeline has just written (SETs before this
 # script on the same connection). This script is the commit point of a batch: the whole batch
-# becomes visible at once, and only ids whose payload is really stored are indexed (a payload HSET
-# refused for lack of memory leaves its id out, so counts never include a missing trajectory).
-# KEYS: idx, traj, count, stat.  ARGV: (id, origin round, steps, score)* - the score is formatted by
-# Python: Lua would print a number above 1e14 with %.14g and lose digits.
+# becomes visible at once, and only ids whose payload is really stored are indexed (a SET refused
+# for lack of memory leaves its id out, so counts never include a missing trajectory).
+# KEYS: idx, count, stat, then the payload key of each trajectory.
+# ARGV: (id, origin round, steps, score)* in the order of the payload keys. The score is formatted
+# by Python: Lua would print a number above 1e14 with %.14g and lose digits.
 # Returns {new, refused}. Refused: ids not stored whose origin round has already ended (a late or
 # replayed write from a finished round - it would dodge that round's deletion, and a deleted
 # trajectory would come back); their payload is removed again and they are counted in stat.
@@ -21,14 +22,14 @@ INDEX = r"""
 local n = #ARGV / 4
 local ids = {}
 for i = 1, n do ids[i] = ARGV[4 * i - 3] end
-local last = tonumber(redis.call('HGET', KEYS[4], 'last_round') or '-1')
+local last = tonumber(redis.call('HGET', KEYS[3], 'last_round') or '-1')
 -- One ZMSCORE (Redis >= 6.2) for the batch: server cost per batch, not per trajectory.
 local score = redis.call('ZMSCORE', KEYS[1], unpack(ids))
 local new, seen = 0, {}
 local zadd, upd, late, dn, ds = {}, {}, {}, {}, {}
 for i = 1, n do
   local id, r, t, sc = ids[i], ARGV[4 * i - 2], tonumber(ARGV[4 * i - 1]), ARGV[4 * i]
-  if redis.call('HEXISTS', KEYS[2], id) == 0 then
+  if redis.call('EXISTS', KEYS[3 + i]) == 0 then
     -- payload not stored (refused for memory): do not index it
   elseif score[i] then
     -- A rewrite: the payload was replaced; keep the step sums exact if its length changed.
@@ -40,7 +41,7 @@ for i = 1, n do
   elseif seen[id] then
     -- the same id twice in one batch: the later payload won; nothing more to count
   elseif tonumber(r) <= last then
-    late[#late + 1] = id
+    late[#late + 1] = KEYS[3 + i]
   else
     seen[id] = true
     zadd[#zadd + 1] = sc; zadd[#zadd + 1] = id
@@ -49,31 +50,35 @@ for i = 1, n do
   end
 end
 if #late > 0 then
-  redis.call('HDEL', KEYS[2], unpack(late))
-  redis.call('HINCRBY', KEYS[4], 'refused_late', #late)
+  redis.call('DEL', unpack(late))
+  redis.call('HINCRBY', KEYS[3], 'refused_late', #late)
 end
 if #zadd > 0 then redis.call('ZADD', KEYS[1], 'NX', unpack(zadd)) end
 if #upd > 0 then redis.call('ZADD', KEYS[1], 'XX', unpack(upd)) end
-for r, v in pairs(dn) do redis.call('HINCRBY', KEYS[3], 'n:' .. r, v) end
-for r, v in pairs(ds) do if v ~= 0 then redis.call('HINCRBY', KEYS[3], 's:' .. r, v) end end
+for r, v in pairs(dn) do redis.call('HINCRBY', KEYS[2], 'n:' .. r, v) end
+for r, v in pairs(ds) do if v ~= 0 then redis.call('HINCRBY', KEYS[2], 's:' .. r, v) end end
 return {new, #late}
 """
 
 # One round boundary, atomically. Mirrors forgetful.store.deletion.plan_deletion exactly.
-# KEYS: idx, traj, count, ends, dels, stat, cfg
+# The deletion itself is this script: the chosen ids leave the index (the only way readers and
+# counts reach a trajectory) in one atomic step. Their payload keys are not in KEYS - which ones
+# is decided here - so the caller frees them right after from the returned list (UNLINK, keys
+# declared), and the 'gc_round' mark set here makes a later call finish that if the caller died.
+# KEYS: idx, count, ends, dels, stat, cfg
 # ARGV: round, strategy, alpha (repr), 1 - alpha (repr), seed words w1..w4, run seed (decimal)
 # Returns {report JSON, newline-joined deleted ids}; a second call for the same round returns the
 # recorded pair and changes nothing. Cost: O(k log N) for k deleted of N stored.
 END_ROUND = r"""
 local SH = 2097152
 local round = ARGV[1]
-local prev = redis.call('HGET', KEYS[4], round)
-if prev then return {prev, redis.call('HGET', KEYS[5], round) or ''} end
-local seed_prev = redis.call('HGET', KEYS[7], 'seed')
+local prev = redis.call('HGET', KEYS[3], round)
+if prev then return {prev, redis.call('HGET', KEYS[4], round) or ''} end
+local seed_prev = redis.call('HGET', KEYS[6], 'seed')
 if seed_prev and seed_prev ~= ARGV[9] then
   return redis.error_reply('ERR run seed ' .. seed_prev .. ' was used for earlier rounds, not ' .. ARGV[9])
 end
-local last = redis.call('HGET', KEYS[6], 'last_round')
+local last = redis.call('HGET', KEYS[5], 'last_round')
 if last and tonumber(round) <= tonumber(last) then
   return redis.error_reply('ERR round ' .. round .. ' cannot end after round ' .. last .. ' ended')
 end
@@ -155,21 +160,34 @@ if k > 0 then
     local sl = {}
     for q = a, math.min(a + CH - 1, #ids) do sl[#sl + 1] = ids[q] end
     redis.call('ZREM', KEYS[1], unpack(sl))
-    redis.call('HDEL', KEYS[2], unpack(sl))
   end
   for r, v in pairs(dn) do
     local rs = string.format('%d', r)
-    redis.call('HINCRBY', KEYS[3], 'n:' .. rs, -v)
-    redis.call('HINCRBY', KEYS[3], 's:' .. rs, -ds[r])
+    redis.call('HINCRBY', KEYS[2], 'n:' .. rs, -v)
+    redis.call('HINCRBY', KEYS[2], 's:' .. rs, -ds[r])
   end
 end
 local report = cjson.encode({round = tonumber(round), strategy = strategy, alpha = ARGV[3], before = n,
                              deleted = k, remaining = n - k})
 local joined = table.concat(ids, '\n')
-redis.call('HSET', KEYS[4], round, report)
-redis.call('HSET', KEYS[5], round, joined)
-redis.call('HSET', KEYS[6], 'last_round', round)
-redis.call('HINCRBY', KEYS[6], 'deleted_total', k)
-redis.call('HSETNX', KEYS[7], 'seed', ARGV[9])
+redis.call('HSET', KEYS[3], round, report)
+redis.call('HSET', KEYS[4], round, joined)
+redis.call('HSET', KEYS[5], 'last_round', round)
+redis.call('HINCRBY', KEYS[5], 'deleted_total', k)
+if k > 0 then redis.call('HSET', KEYS[5], 'gc_round', round) end
+redis.call('HSETNX', KEYS[6], 'seed', ARGV[9])
 return {report, joined}
+"""
+
+# Free the payloads of ids a boundary took out of the index. KEYS: idx, then one payload key per
+# id in ARGV. A payload whose id is (again) in the index is kept: a writer may legitimately have
+# stored that id since, and the index is the truth. Returns the number of keys freed.
+FREE = r"""
+local freed = 0
+for i = 1, #ARGV do
+  if not redis.call('ZSCORE', KEYS[1], ARGV[i]) then
+    freed = freed + redis.call('UNLINK', KEYS[1 + i])
+  end
+end
+return freed
 """

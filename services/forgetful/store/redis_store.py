@@ -4,16 +4,20 @@ Key layout (all keys of a run share the Redis Cluster hash tag ``{run_id}``):
 
 =========================  ======  ===========================================================
 ``fg:{run}:schema``        string  the run's :class:`TrajectorySchema` (protobuf), set once
-``fg:{run}:traj``          hash    trajectory id -> encoded Trajectory (protobuf)
+``fg:{run}:t:ID``          string  the encoded Trajectory (protobuf) of trajectory ID
 ``fg:{run}:idx``           zset    trajectory id, score = origin round * 2**21 + T (canonical order)
 ``fg:{run}:count``         hash    ``n:R`` / ``s:R`` -> trajectories / steps of origin round R
 ``fg:{run}:ends``          hash    round -> JSON report of that round boundary
 ``fg:{run}:dels``          hash    round -> newline-joined ids deleted at that boundary
-``fg:{run}:stat``          hash    ``last_round``, ``deleted_total``, ``refused_late``
+``fg:{run}:stat``          hash    ``last_round``, ``deleted_total``, ``refused_late``, ``gc_round``
 ``fg:{run}:cfg``           hash    ``seed``: the run seed the boundaries were drawn with
 ``fg:{run}:corrupt``       set     ids whose stored value did not decode (seen by any reader)
 ``fg:{run}:meta:NAME``     string  small blobs (weights, manifests) put by other components
+``fg:runs``                set     run ids with a schema or meta on this server (for list_runs)
 =========================  ======  ===========================================================
+
+Payloads are plain string keys, not fields of one hash: Redis stores a SET's value without
+copying it, while HSET copies every 100 KB value once more (measured: 43 us against 3 us per call).
 
 Every count, round and version lives in Redis (never only in this object), so any number of
 processes on any hosts can share a run. The only per-object state is the schema cache (a schema
@@ -56,19 +60,18 @@ class _Keys:
     def __init__(self, run_id: str):
         p = f"fg:{{{run_id}}}:"
         self.prefix = p
-        for name in ("schema", "traj", "idx", "count", "ends", "dels", "stat", "cfg", "corrupt"):
+        for name in ("schema", "idx", "count", "ends", "dels", "stat", "cfg", "corrupt"):
             setattr(self, name, p + name)
+
+    def payload(self, tid: str) -> str:
+        return f"{self.prefix}t:{tid}"
 
     def meta(self, key: str) -> str:
         return f"{self.prefix}meta:{key}"
 
     @property
-    def index_keys(self) -> list[str]:
-        return [self.idx, self.traj, self.count, self.stat]
-
-    @property
     def end_keys(self) -> list[str]:
-        return [self.idx, self.traj, self.count, self.ends, self.dels, self.stat, self.cfg]
+        return [self.idx, self.count, self.ends, self.dels, self.stat, self.cfg]
 
 
 def _s(v: bytes | str) -> str:
@@ -107,6 +110,7 @@ class TrajectoryStore:
         self._lock = threading.Lock()
         self._index = client.register_script(lua.INDEX)
         client.script_load(lua.INDEX)  # add() calls it by its SHA inside pipelines
+        self._free = client.register_script(lua.FREE)
         self._end = client.register_script(lua.END_ROUND)
         self.skipped_corrupt = 0
         """Undecodable or off-schema entries this object has skipped while reading."""
@@ -124,6 +128,7 @@ class TrajectoryStore:
         """
         if not isinstance(schema, TrajectorySchema):
             raise SchemaError(f"declare_schema needs a TrajectorySchema, got {type(schema).__name__}")
+        self.client.sadd(RUNS_KEY, self.run_id)
         if not self.client.set(self.keys.schema, schema.to_bytes(), nx=True):
             existing = self.schema()
             if existing != schema:
@@ -208,20 +213,21 @@ class TrajectoryStore:
     def _write_locked(self, trajs: Sequence[Trajectory], stored_before: int) -> int:
         payloads = self._encode_batch(trajs)
         args: list = []
+        keys = [self.keys.idx, self.keys.count, self.keys.stat]
         mapping = {}
         for t, p in zip(trajs, payloads):
             tid = t.id
-            mapping[tid] = p
+            mapping[self.keys.payload(tid)] = p
             args += [tid, int(t.round), t.steps, index_score(t.round, t.steps)]
-        # No MULTI: the payload HSETs run as they stream in (a transaction would hold them until
+        keys += list(mapping)
+        # No MULTI: the payload SETs run as they stream in (a transaction would hold them until
         # EXEC and double the wait), and the index script is the commit point - atomic, and it
         # indexes only payloads that are really there. A payload whose index step never ran is
         # invisible to readers and counts (no index entry) and is indexed by a retry.
         for attempt in (0, 1):
             pipe = self.client.pipeline(transaction=False)
-            for tid, p in mapping.items():
-                pipe.hset(self.keys.traj, tid, p)
-            keys = self.keys.index_keys
+            for key, p in mapping.items():
+                pipe.set(key, p)
             pipe.evalsha(self._index.sha, len(keys), *keys, *args)
             try:
                 res = pipe.execute()
@@ -291,12 +297,17 @@ class TrajectoryStore:
         :attr:`skipped_corrupt`, its key appended to :attr:`corrupt_keys`, logged, and recorded in
         Redis for ``stats()``. Nothing in a value is ever executed (no pickle).
         """
+        explicit = ids is not None
         ids = self.ids() if ids is None else [str(i) for i in ids]
         schema = self.schema()
         out: list[Trajectory] = []
         for a in range(0, len(ids), self.read_batch):
             chunk = ids[a:a + self.read_batch]
-            for tid, raw in zip(chunk, self.client.hmget(self.keys.traj, chunk)):
+            if explicit and chunk:  # only indexed ids: a deleted one's payload may not be freed yet
+                chunk = [i for i, sc in zip(chunk, self.client.zmscore(self.keys.idx, chunk)) if sc is not None]
+                if not chunk:
+                    continue
+            for tid, raw in zip(chunk, self.client.mget([self.keys.payload(i) for i in chunk])):
                 if raw is None:
                     continue
                 try:
@@ -312,7 +323,7 @@ class TrajectoryStore:
         return out
 
     def _corrupt(self, tid: str, err: Exception) -> None:
-        key = f"{self.keys.traj}[{tid}]"
+        key = self.keys.payload(tid)
         self.skipped_corrupt += 1
         self.corrupt_keys.append(key)
         log.warning("skipping corrupt trajectory entry %s: %s", key, err)
@@ -353,12 +364,15 @@ class TrajectoryStore:
             raise StoreError(f"deletion must be a Deletion value, got {deletion!r}")
         args = [int(round), deletion.name, repr(deletion.alpha), repr(1.0 - deletion.alpha),
                 *seed_words(self.seed, round, deletion.name), self.seed]
+        self._finish_free()  # a previous boundary whose caller died before freeing its payloads
         try:
             report_raw, joined = self._end(keys=self.keys.end_keys, args=args)
         except ResponseError as e:
             raise StoreError(f"run {self.run_id!r}: cannot end round {round}: {e}") from None
         rep = json.loads(report_raw)
         joined = _s(joined)
+        if joined:
+            self._free_payloads(int(round), joined.split("\n"))
         result = RoundDeletion(round=int(rep["round"]), strategy=rep["strategy"], alpha=float(rep["alpha"]),
                                before=int(rep["before"]), deleted=int(rep["deleted"]),
                                remaining=int(rep["remaining"]),
@@ -367,6 +381,23 @@ class TrajectoryStore:
             raise StoreError(f"run {self.run_id!r}: round {round} already ended with "
                              f"{result.strategy}({result.alpha:g}), not {deletion}")
         return result
+
+    def _free_payloads(self, round: int, ids: list[str]) -> int:
+        """UNLINK the payloads of ``ids`` (deleted at ``round``'s boundary) unless re-indexed."""
+        freed = 0
+        for a in range(0, len(ids), 1000):
+            chunk = ids[a:a + 1000]
+            freed += int(self._free(keys=[self.keys.idx, *map(self.keys.payload, chunk)], args=chunk))
+        # Clear the mark unless a later boundary has already set its own.
+        if self.client.hget(self.keys.stat, "gc_round") == str(round).encode():
+            self.client.hdel(self.keys.stat, "gc_round")
+        return freed
+
+    def _finish_free(self) -> None:
+        mark = self.client.hget(self.keys.stat, "gc_round")
+        if mark is not None:
+            joined = self.client.hget(self.keys.dels, mark)
+            self._free_payloads(int(mark), _s(joined).split("\n") if joined else [])
 
     def round_reports(self) -> list[RoundDeletion]:
         """Every recorded round boundary, by round (without deleted ids)."""
@@ -405,7 +436,7 @@ class TrajectoryStore:
             "deleted_total": st.get("deleted_total", 0),
             "refused_late_writes": st.get("refused_late", 0),
             "corrupt_entries_seen": int(corrupt),
-            "memory": {"trajectories_bytes_estimate": self._memory_usage(self.keys.traj),
+            "memory": {"trajectories_bytes_estimate": self._payload_memory(int(n)),
                        "index_bytes_estimate": self._memory_usage(self.keys.idx),
                        "server_used_memory_bytes": server_memory(self.client)},
         }
@@ -418,6 +449,15 @@ class TrajectoryStore:
         except redis.exceptions.ResponseError:
             return None
 
+    def _payload_memory(self, n: int, sample: int = 32) -> int | None:
+        """Estimated memory of the run's payload keys: mean MEMORY USAGE of a sample, times n."""
+        if n == 0:
+            return 0
+        ids = [_s(i) for i in self.client.zrange(self.keys.idx, 0, sample - 1)]
+        sizes = [self._memory_usage(self.keys.payload(i)) for i in ids]
+        sizes = [v for v in sizes if v]
+        return int(sum(sizes) / len(sizes) * n) if sizes else None
+
     # -- small blobs ------------------------------------------------------------------------
     def put_meta(self, key: str, value: bytes) -> None:
         """Store the bytes ``value`` under the run's metadata ``key`` (e.g. published weights)."""
@@ -425,6 +465,7 @@ class TrajectoryStore:
             raise StoreError(f"meta key {key!r} is not valid: 1-200 of letters, digits and . _ : / -")
         if not isinstance(value, (bytes, bytearray, memoryview)):
             raise StoreError(f"meta value for {key!r} must be bytes (serialise it first), got {type(value).__name__}")
+        self.client.sadd(RUNS_KEY, self.run_id)
         self.client.set(self.keys.meta(key), bytes(value))
 
     def get_meta(self, key: str) -> bytes | None:
@@ -434,7 +475,9 @@ class TrajectoryStore:
         return self.client.get(self.keys.meta(key))
 
     def drop(self) -> int:
-        """Delete every key of the run (trajectories, index, reports, meta); returns keys removed."""
+        """Delete every key of the run (trajectories, index, reports, meta); returns keys removed.
+
+        Iterates the server's keyspace (SCAN), so it takes time proportional to the whole server."""
         removed = 0
         batch: list = []
         for k in self.client.scan_iter(match=self.keys.prefix + "*", count=1000):
@@ -444,6 +487,7 @@ class TrajectoryStore:
                 batch = []
         if batch:
             removed += self.client.unlink(*batch)
+        self.client.srem(RUNS_KEY, self.run_id)
         self._schema = None
         return int(removed)
 
@@ -470,12 +514,10 @@ def server_memory(client: redis.Redis) -> int | None:
         return None
 
 
+RUNS_KEY = "fg:runs"
+"""Set of run ids on the server (outside every run's hash tag: it spans runs)."""
+
+
 def list_runs(client: redis.Redis) -> list[str]:
-    """Run ids that have any key on this server, sorted."""
-    runs = set()
-    for k in client.scan_iter(match="fg:{*}:*", count=1000):
-        k = _s(k)
-        a, b = k.find("{"), k.find("}")
-        if 0 < a < b:
-            runs.add(k[a + 1:b])
-    return sorted(runs)
+    """Run ids with a declared schema or metadata on this server, sorted."""
+    return sorted(_s(r) for r in client.smembers(RUNS_KEY))

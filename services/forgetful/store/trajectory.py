@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 from google.protobuf.message import DecodeError
@@ -266,7 +266,7 @@ def _safe_id(t: object) -> str:
         return "<no id>"
 
 
-def _varint(n: int) -> bytes:
+def _varint_slow(n: int) -> bytes:
     out = bytearray()
     while True:
         b, n = n & 0x7F, n >> 7
@@ -277,26 +277,49 @@ def _varint(n: int) -> bytes:
             return bytes(out)
 
 
+_SMALL_VARINTS = tuple(_varint_slow(i) for i in range(1 << 14))  # tags, dims, small counts: one lookup
+
+
+def _varint(n: int) -> bytes:
+    """Protobuf base-128 varint of a non-negative int."""
+    return _SMALL_VARINTS[n] if n < 16384 else _varint_slow(n)
+
+
+# Array field 2 (dtype) of each storable dtype, keyed by the little-endian dtype itself.
+_DTYPE_FIELDS = {dt: b"\x12" + _varint(len(k)) + k.encode() for k, dt in _DTYPES.items()}
+
+
 def _array_field(number: int, a: np.ndarray) -> list:
     """Wire-format parts of ``Array`` field ``number`` holding ``a``, without copying its data.
 
     The parts are exactly what protobuf's own serialiser emits (field order 1, 2, 3; an empty
     ``data`` omitted as proto3 does), which tests/test_store_codec.py checks byte for byte.
     """
-    a = np.asarray(a)
-    dt = _le_dtype(a.dtype)
-    if dt.str not in _DTYPES:
-        raise SchemaError(f"array dtype {a.dtype} cannot be stored; numeric dtypes only ({', '.join(_DTYPES)})")
-    a = np.ascontiguousarray(a, dtype=dt)
-    key = dt.str.encode()
-    tail = b"\x12" + _varint(len(key)) + key
-    if a.ndim:
-        packed = b"".join(_varint(d) for d in a.shape)
-        tail += b"\x1a" + _varint(len(packed)) + packed
+    if not isinstance(a, np.ndarray):
+        a = np.asarray(a)
+    dtype_field = _DTYPE_FIELDS.get(a.dtype)
+    if dtype_field is None or not a.flags.c_contiguous:  # big-endian, strided or not storable
+        dt = _le_dtype(a.dtype)
+        if dt.str not in _DTYPES:
+            raise SchemaError(f"array dtype {a.dtype} cannot be stored; numeric dtypes only ({', '.join(_DTYPES)})")
+        a = np.ascontiguousarray(a, dtype=dt)
+        dtype_field = _DTYPE_FIELDS[a.dtype]
     n = a.nbytes
-    data = memoryview(a.reshape(-1).view(np.uint8))
+    tail = dtype_field
+    if a.ndim:
+        packed = b"".join([_varint(d) for d in a.shape])
+        tail += b"\x1a" + _varint(len(packed)) + packed
+    data = memoryview(a.reshape(-1).view(np.uint8)) if n else b""
     head = (b"\x0a" + _varint(n)) if n else b""
     return [_varint((number << 3) | 2), _varint(len(head) + n + len(tail)), head, data, tail]
+
+
+@lru_cache(maxsize=256)
+def _constant_fields(run_id: str, env: str, features: tuple[str, ...]) -> tuple[bytes, bytes]:
+    """Wire bytes of fields 1-2 (format_version, run_id) and 7-8 (env, features)."""
+    a = pb.Trajectory(format_version=FORMAT_VERSION, run_id=run_id).SerializeToString()
+    b = pb.Trajectory(env=env, features=features).SerializeToString()
+    return a, b
 
 
 def encode(t: Trajectory) -> bytes:
@@ -311,16 +334,38 @@ def encode(t: Trajectory) -> bytes:
 
 def encode_parts(t: Trajectory) -> list:
     """The pieces (bytes and memoryviews of the arrays) whose concatenation is :func:`encode`."""
-    head = pb.Trajectory(format_version=FORMAT_VERSION, run_id=t.run_id, round=int(t.round), actor=int(t.actor),
-                         episode=int(t.episode), weights_version=int(t.weights_version), env=t.env,
-                         features=t.features, context=np.asarray(t.context, dtype=np.float64).tolist(),
-                         seed=int(t.seed)).SerializeToString()
-    flags = pb.Trajectory(terminated=bool(t.terminated), truncated=bool(t.truncated)).SerializeToString()
-    parts = [head, *_array_field(11, t.observations), *_array_field(12, t.actions), *_array_field(13, t.rewards),
+    # Fields 1-10 in field order, proto3 style (zero scalars and empty fields left out). The
+    # per-run constant fields are encoded once and cached.
+    run_part, env_part = _constant_fields(t.run_id, t.env, tuple(t.features))
+    head = [run_part]
+    for tag, v in ((b"\x18", t.round), (b"\x20", t.actor), (b"\x28", t.episode), (b"\x30", t.weights_version)):
+        v = int(v)
+        if v:
+            head += (tag, _varint(v if v > 0 else v + 2**64))  # int64: negatives as 10-byte varints
+    head.append(env_part)
+    ctx = np.ascontiguousarray(t.context, dtype="<f8")
+    if ctx.size:
+        head += (b"\x4a", _varint(ctx.nbytes), ctx.tobytes())
+    if int(t.seed):
+        head += (b"\x50", _varint(int(t.seed)))
+    flags = (b"\x70\x01" if t.terminated else b"") + (b"\x78\x01" if t.truncated else b"")
+    parts = [*head, *_array_field(11, t.observations), *_array_field(12, t.actions), *_array_field(13, t.rewards),
              flags]
     if t.context_estimates is not None:
         parts += _array_field(16, t.context_estimates)
-    return parts
+    # Coalesce the small pieces between the array payloads: fewer, larger copies downstream.
+    out, small = [], []
+    for p in parts:
+        if isinstance(p, memoryview):
+            if small:
+                out.append(b"".join(small))
+                small = []
+            out.append(p)
+        elif p:
+            small.append(p)
+    if small:
+        out.append(b"".join(small))
+    return out
 
 
 def encode_reference(t: Trajectory) -> bytes:

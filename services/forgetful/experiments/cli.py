@@ -1,0 +1,59 @@
+"""``forgetful sweep`` and ``forgetful report``: flag parsing only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from ..errors import ForgetfulError
+
+
+def sweep_cmd(
+    config: Path = typer.Argument(..., help="Sweep YAML file (settings + grid; see docs/results.md)."),
+    out: Path = typer.Option(..., "--out", help="Sweep folder: runs/<run_id>/result.json, tables.md, plots."),
+    redis: str = typer.Option("", help="Redis URL shared by every run (default: an embedded server, AOF in DIR/redis)."),
+    ray_address: str = typer.Option("", help="Ray cluster the runs join (default: a local cluster for the sweep)."),
+    parallel: int = typer.Option(0, help="Runs at once (default: the file's 'parallel', else half the cores)."),
+    keep_data: bool = typer.Option(False, help="Keep finished runs' trajectories in Redis."),
+    report: bool = typer.Option(True, help="Write DIR/tables.md and plots at the end."),
+    dry_run: bool = typer.Option(False, help="Validate and list the runs, run nothing."),
+) -> None:
+    """Run a grid of runs in parallel on one Ray cluster and one Redis; resumable (run it again)."""
+    from rich.console import Console
+
+    from .sweep import Sweep, SweepOptions, load_sweep
+
+    if parallel < 0:
+        raise ForgetfulError(f"--parallel {parallel} must be positive")
+    spec = load_sweep(config)
+    console = Console(stderr=True)
+    if dry_run:
+        for cfg in spec.runs:
+            state = "finished" if (out / "runs" / cfg.run_id / "result.json").exists() else "to run"
+            typer.echo(f"{cfg.run_id}\t{state}")
+        typer.echo(f"{len(spec.runs)} runs")
+        return
+    summary = Sweep(spec, SweepOptions(out=out, redis=redis, ray_address=ray_address, parallel=parallel,
+                                       keep_data=keep_data, report=report), console).execute()
+    typer.echo(f"{summary.done + summary.skipped}/{summary.total} runs finished ({summary.skipped} from before), "
+               f"{len(summary.failed)} failed{', interrupted' if summary.interrupted else ''}; {out}")
+    for rid in summary.failed:
+        typer.echo(f"failed: {rid} (log: {out / 'runs' / rid / 'run.log'})", err=True)
+    if summary.interrupted:
+        raise typer.Exit(130)
+    if summary.failed:
+        raise typer.Exit(1)
+
+
+def report_cmd(
+    folder: Path = typer.Argument(..., help="Folder searched (recursively) for result.json files."),
+    estimator: str = typer.Option("lstm", help="Estimator of the alpha table and the store-composition plot."),
+    out: Path = typer.Option(None, help="Where tables.md and the plots go (default: FOLDER)."),
+) -> None:
+    """Paper-style tables (tables.md) and PNG plots from every result.json under FOLDER."""
+    from .report import build_report
+
+    written = build_report(folder, estimator=estimator, out=out)
+    for p in written:
+        typer.echo(str(p))

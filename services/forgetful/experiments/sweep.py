@@ -1,0 +1,605 @@
+"""Sweeps: a YAML grid of runs, executed in parallel against one Ray cluster and one Redis.
+
+A sweep file has four top-level keys (any other is refused)::
+
+    name: repro-pendulum          # optional label
+    parallel: 2                   # optional default for --parallel
+    settings:                     # RunConfig fields shared by every run
+      rounds: 4
+      samples_per_round: 5000
+    grid:                         # one block, or a list of blocks; each block is a cross product
+      - env: pendulum
+        features: [[g, l]]        # a list of feature sets (a set: a list or "g,l")
+        estimator: [lstm, gru]
+        deletion: random
+        alpha: [0.5, 0.8, 0.9, 1.0]
+        seed: [0, 1, 2]
+
+Every key of ``settings`` and of a block is a :class:`~forgetful.runtime.config.RunConfig` field
+(``redis``, ``ray_address``, ``metrics_port`` and ``run_id`` are the sweep's to set); a block value
+that is a list is an axis, a scalar is one value, and a block overrides ``settings``. Runs are the
+union of the blocks' products, deduplicated by run id. Sweeps default to ``actors: 1`` so that
+several runs fit on a few cores.
+
+How runs execute (and why): each run is a separate ``python -m forgetful.experiments.sweep child``
+process, a Ray *driver* that joins the sweep's cluster (its rollout and learner actors run there) and
+the sweep's Redis. A run that crashes, leaks memory or is killed cannot take the sweep or other runs
+with it, its log is its own file, and resuming it is exactly ``Run.resume``. Nesting the coordinator
+inside a Ray task would save a process start per run but would put a long-lived driver inside a
+worker slot and couple failures. Children die with the sweep (``PR_SET_PDEATHSIG``).
+
+Invariants:
+  * the folder of a run is ``DIR/runs/<run_id>/``; ``result.json`` there means finished, and a
+    finished run is never started again;
+  * ``state.json`` without ``result.json`` means interrupted: the run is resumed from its last
+    completed round, which needs the Redis data of that run. The sweep's embedded Redis therefore
+    keeps its append-only file in ``DIR/redis/`` and reloads it when the sweep is started again;
+  * one sweep process per folder at a time (``DIR/sweep.lock``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import fcntl
+import itertools
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+from ..errors import ForgetfulError
+from ..runtime.config import RunConfig
+
+#: Top-level keys of a sweep file.
+SWEEP_KEYS = ("name", "parallel", "settings", "grid")
+#: RunConfig fields the sweep itself sets for every run.
+MANAGED = ("redis", "ray_address", "metrics_port", "run_id", "extra")
+#: Settings a sweep changes from RunConfig's defaults (unless the file sets them).
+SWEEP_DEFAULTS = {"actors": 1}
+
+RESULT_FILE = "result.json"
+STATE_FILE = "state.json"
+CONFIG_FILE = "config.json"
+LOG_FILE = "run.log"
+
+
+class SweepConfigError(ForgetfulError):
+    """A sweep file that cannot be used; the message names the file, the key and the bad value."""
+
+
+def run_keys() -> tuple[str, ...]:
+    return tuple(f.name for f in fields(RunConfig) if f.name not in MANAGED)
+
+
+def sweep_run_id(cfg: RunConfig) -> str:
+    """The run id a sweep gives ``cfg``: the settings-derived id, with ``+`` (feature separator) as ``_``.
+
+    Stable across sweep restarts, so a run's folder and its Redis namespace are found again.
+    """
+    rid = re.sub(r"[^A-Za-z0-9._-]", "_", replace(cfg, run_id="").derived_run_id())
+    return rid[:128]
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A parsed, validated sweep file.
+
+    Attributes:
+        name: label of the sweep (the file's stem unless ``name`` is given).
+        source: the file it was read from.
+        runs: every run, validated, with its sweep run id; unique run ids, in file order.
+        parallel: the file's default for the number of runs at once (0: not given).
+    """
+
+    name: str
+    source: str
+    runs: tuple[RunConfig, ...]
+    parallel: int = 0
+
+
+def _features(value, where: str):
+    if isinstance(value, str):
+        return tuple(f.strip() for f in value.split(",") if f.strip())
+    if isinstance(value, (list, tuple)) and value and all(isinstance(f, str) for f in value):
+        return tuple(value)
+    raise SweepConfigError(f"{where}: features={value!r} must be a feature set: a list of names or 'f1,f2'")
+
+
+def _scalar(key: str, value, where: str):
+    if key == "features":
+        return _features(value, where)
+    if isinstance(value, (dict, list, tuple)) or value is None:
+        raise SweepConfigError(f"{where}: {key}={value!r} must be a single value")
+    return value
+
+
+def _axis(key: str, value, where: str) -> list:
+    if key == "features":
+        if isinstance(value, list) and value and all(isinstance(v, list) for v in value):
+            return [_features(v, where) for v in value]
+        if isinstance(value, list) and value and all(isinstance(v, str) for v in value):
+            return [_features(v, where) for v in value]  # each string is one set: [g, "g,l"]
+        return [_features(value, where)]
+    if isinstance(value, list):
+        if not value:
+            raise SweepConfigError(f"{where}: {key} is an empty list")
+        return [_scalar(key, v, where) for v in value]
+    return [_scalar(key, value, where)]
+
+
+def parse_sweep(data, source: str = "<sweep>", check_policies: bool = True) -> SweepSpec:
+    """Expand and validate sweep data (the YAML document as Python objects)."""
+    if not isinstance(data, dict):
+        raise SweepConfigError(f"{source}: a sweep file is a mapping with keys {', '.join(SWEEP_KEYS)}; "
+                               f"got {type(data).__name__}")
+    unknown = [k for k in data if k not in SWEEP_KEYS]
+    if unknown:
+        raise SweepConfigError(f"{source}: unknown key {unknown[0]!r}; valid top-level keys: {', '.join(SWEEP_KEYS)}")
+    allowed = run_keys()
+    settings = data.get("settings") or {}
+    if not isinstance(settings, dict):
+        raise SweepConfigError(f"{source}: settings must be a mapping of run settings, got {settings!r}")
+    base = dict(SWEEP_DEFAULTS)
+    for k, v in settings.items():
+        if k not in allowed:
+            raise SweepConfigError(f"{source}: settings: unknown run setting {k!r}; valid: {', '.join(allowed)}")
+        base[k] = _scalar(k, v, f"{source}: settings")
+    grid = data.get("grid")
+    if grid is None:
+        raise SweepConfigError(f"{source}: no 'grid' (a mapping of run settings to lists, or a list of them)")
+    blocks = grid if isinstance(grid, list) else [grid]
+    if not blocks:
+        raise SweepConfigError(f"{source}: grid is an empty list")
+    parallel = data.get("parallel", 0)
+    if not isinstance(parallel, int) or isinstance(parallel, bool) or parallel < 0:
+        raise SweepConfigError(f"{source}: parallel={parallel!r} must be a positive integer")
+
+    runs: dict[str, RunConfig] = {}
+    for bi, block in enumerate(blocks, 1):
+        where = f"{source}: grid block {bi}"
+        if not isinstance(block, dict) or not block:
+            raise SweepConfigError(f"{where} must be a non-empty mapping of run settings, got {block!r}")
+        axes = []
+        for k, v in block.items():
+            if k not in allowed:
+                raise SweepConfigError(f"{where}: unknown run setting {k!r}; valid: {', '.join(allowed)}")
+            axes.append((k, _axis(k, v, where)))
+        keys = [k for k, _ in axes]
+        for combo in itertools.product(*[vals for _, vals in axes]):
+            d = {**base, **dict(zip(keys, combo))}
+            label = " ".join(f"{k}={v if not isinstance(v, tuple) else ','.join(v)}" for k, v in zip(keys, combo))
+            try:
+                cfg = RunConfig(**d).validated()
+                cfg = replace(cfg, run_id=sweep_run_id(cfg)).validated()
+                if check_policies:
+                    from ..runtime.coordinator import resolve_policy_dir
+
+                    resolve_policy_dir(cfg)
+            except ForgetfulError as e:
+                raise SweepConfigError(f"{where} ({label}): {e}") from None
+            except (TypeError, ValueError) as e:
+                raise SweepConfigError(f"{where} ({label}): {e}") from None
+            runs.setdefault(cfg.run_id, cfg)
+    name = data.get("name") or Path(source).stem
+    if not isinstance(name, str):
+        raise SweepConfigError(f"{source}: name={name!r} must be a string")
+    return SweepSpec(name=name, source=source, runs=tuple(runs.values()), parallel=parallel)
+
+
+def load_sweep(path: str | Path, check_policies: bool = True) -> SweepSpec:
+    """Read, expand and validate a sweep YAML file (errors: :class:`SweepConfigError`, one line)."""
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise SweepConfigError(f"sweep file {str(p)!r} not found")
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise SweepConfigError(f"{p}: invalid YAML{at}: {problem}") from None
+    return parse_sweep(data, str(p), check_policies)
+
+
+# -- execution ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SweepOptions:
+    """How to execute a sweep.
+
+    Attributes:
+        out: the sweep folder (``runs/<run_id>/`` per run, ``redis/``, ``sweep.json``).
+        redis: Redis URL shared by all runs; empty: an embedded server with its AOF in ``out/redis``.
+        ray_address: Ray cluster the runs join; empty: a local cluster started for the sweep.
+        parallel: runs at once (0: the file's ``parallel``, else half the cores, at least 1).
+        keep_data: keep a finished run's trajectories in Redis (default: dropped once result.json is written).
+        report: write ``tables.md`` and plots at the end.
+        retry_failed: start runs again whose previous attempt failed (they are retried by default).
+    """
+
+    out: Path
+    redis: str = ""
+    ray_address: str = ""
+    parallel: int = 0
+    keep_data: bool = False
+    report: bool = True
+
+
+@dataclass
+class RunStatus:
+    cfg: RunConfig
+    dir: Path
+    state: str = "queued"  # queued, running, done, skipped, failed
+    proc: subprocess.Popen | None = None
+    started: float = 0.0
+    seconds: float = 0.0
+    message: str = ""
+    resumed: bool = False
+
+
+@dataclass
+class SweepSummary:
+    total: int
+    done: int
+    skipped: int
+    failed: list[str] = field(default_factory=list)
+    interrupted: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed and not self.interrupted
+
+
+def _last_line(path: Path, limit: int = 4096) -> str:
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - limit))
+            lines = [ln.strip() for ln in f.read().decode(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    return re.sub(r"\s+cli\.py:\d+$", "", lines[-1]) if lines else ""
+
+
+def _error_line(path: Path) -> str:
+    """The most telling line of a failed run's log: its ``error:`` line, else its last line."""
+    try:
+        text = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    for ln in reversed(text):
+        if ln.startswith("error:") or re.match(r"^[A-Za-z_.]+(Error|Exception): ", ln):
+            return ln.strip()
+    return _last_line(path)
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def _raise_interrupt(signum, frame):
+    raise _Interrupted(signal.Signals(signum).name)
+
+
+class Sweep:
+    """Executes a :class:`SweepSpec` into ``options.out``; see the module docstring for the invariants."""
+
+    def __init__(self, spec: SweepSpec, options: SweepOptions, console=None):
+        from rich.console import Console
+
+        self.spec = spec
+        self.opt = replace(options, out=Path(options.out).resolve())
+        self.console = console or Console(stderr=True)
+        self.runs = [RunStatus(cfg, self.opt.out / "runs" / cfg.run_id) for cfg in spec.runs]
+        par = self.opt.parallel or spec.parallel or max(1, (os.cpu_count() or 2) // 2)
+        self.parallel = max(1, par)
+        self._redis = None
+        self._redis_url = self.opt.redis
+        self._ray_address = self.opt.ray_address
+        self._owns_ray = False
+        self._ray_tmp: str | None = None
+
+    # -- services --------------------------------------------------------------------------------
+    def _start_redis(self) -> None:
+        if self._redis_url:
+            from ..store import connect
+
+            client, _ = connect(self._redis_url)  # checks reachability and the eviction policy now
+            client.close()
+            return
+        from ..store import EmbeddedRedis
+
+        rdir = self.opt.out / "redis"
+        rdir.mkdir(parents=True, exist_ok=True)
+        info = rdir / "server.json"
+        if info.exists():  # a server left running by a sweep that was killed: stop it, keep its file
+            try:
+                pid = int(json.loads(info.read_text())["pid"])
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+                if "redis" in cmd and str(rdir) in cmd:
+                    os.kill(pid, signal.SIGTERM)
+                    for _ in range(100):
+                        if not Path(f"/proc/{pid}").exists():
+                            break
+                        time.sleep(0.1)
+            except (OSError, ValueError, KeyError):
+                pass
+        # The server's own --dir comes last on its command line, so the AOF lives in DIR/redis and a
+        # restarted sweep reloads it (the runs that were interrupted need their data back).
+        self._redis = EmbeddedRedis(appendonly=True, appendfsync="everysec", tcp=True,
+                                    extra_args=("--dir", str(rdir)))
+        self._redis_url = self._redis.url
+        pid = getattr(getattr(self._redis, "_proc", None), "pid", None)
+        info.write_text(json.dumps({"pid": pid, "url": self._redis_url}))
+
+    def _start_ray(self) -> None:
+        if self._ray_address:
+            return
+        import ray
+
+        per_run = max(r.cfg.actors for r in self.runs) + 1  # rollout actors + the learner
+        tmp = os.environ.get("RAY_TMPDIR") or None
+        if tmp is None:  # short path: Ray's socket names must stay under about 100 bytes
+            self._ray_tmp = tmp = tempfile.mkdtemp(prefix="fgray-", dir="/tmp")
+        ray.init(num_cpus=max(os.cpu_count() or 1, self.parallel * per_run), include_dashboard=False,
+                 _temp_dir=tmp, log_to_driver=False, logging_level="WARNING")
+        self._owns_ray = True
+        self._ray_address = ray.get_runtime_context().gcs_address
+
+    def _stop_services(self) -> None:
+        if self._owns_ray:
+            import ray
+
+            ray.shutdown()
+            self._owns_ray = False
+        if self._ray_tmp:
+            import shutil
+
+            shutil.rmtree(self._ray_tmp, ignore_errors=True)
+            self._ray_tmp = None
+        if self._redis is not None:
+            self._redis.stop()
+            self._redis = None
+            try:
+                (self.opt.out / "redis" / "server.json").unlink()
+            except OSError:
+                pass
+
+    # -- runs ------------------------------------------------------------------------------------
+    def _launch(self, rs: RunStatus) -> None:
+        rs.dir.mkdir(parents=True, exist_ok=True)
+        cfg_file = rs.dir / CONFIG_FILE
+        cfg_file.write_text(json.dumps(rs.cfg.to_dict(), indent=1))
+        rs.resumed = (rs.dir / STATE_FILE).exists()
+        env = dict(os.environ)
+        env.setdefault("OMP_NUM_THREADS", "1")  # evaluation runs in the driver; cores are shared
+        env.pop("RAY_ADDRESS", None)
+        cmd = [sys.executable, "-m", "forgetful.experiments.sweep", "child", str(rs.dir),
+               "--redis", self._redis_url, "--ray-address", self._ray_address, "--parent-pid", str(os.getpid())]
+        log = open(rs.dir / LOG_FILE, "ab")
+        log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} {'resume' if rs.resumed else 'start'}\n".encode())
+        log.flush()
+        rs.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env)
+        log.close()
+        rs.state, rs.started = "running", time.time()
+
+    def _finished(self, rs: RunStatus, rc: int) -> None:
+        rs.seconds = time.time() - rs.started
+        rs.proc = None
+        if rc == 0 and (rs.dir / RESULT_FILE).exists():
+            rs.state = "done"
+            try:
+                res = json.loads((rs.dir / RESULT_FILE).read_text())
+                rs.message = f"gap {res['robustness_gap']['mean']:.3f} ± {res['robustness_gap']['std']:.3f}"
+            except (OSError, ValueError, KeyError):
+                rs.message = ""
+            if not self.opt.keep_data:
+                self._drop(rs.cfg.run_id)
+            self.console.log(f"[green]done[/] {rs.cfg.run_id} {rs.message} ({rs.seconds:.0f} s)")
+        else:
+            rs.state = "failed"
+            rs.message = f"exit {rc}: {_error_line(rs.dir / LOG_FILE)}"
+            self.console.log(f"[red]failed[/] {rs.cfg.run_id} {rs.message} (log: {rs.dir / LOG_FILE})")
+
+    def _drop(self, run_id: str) -> None:
+        from ..store import TrajectoryStore, connect
+
+        try:
+            client, _ = connect(self._redis_url)
+            try:
+                TrajectoryStore(client, run_id).drop()
+            finally:
+                client.close()
+        except ForgetfulError as e:
+            self.console.log(f"could not drop the data of {run_id}: {e}")
+
+    def _render(self):
+        from rich.console import Group
+        from rich.table import Table
+
+        counts = {s: sum(r.state == s for r in self.runs) for s in ("queued", "running", "done", "skipped", "failed")}
+        finished = counts["done"] + counts["skipped"] + counts["failed"]
+        total = len(self.runs)
+        width = 30
+        filled = int(width * finished / total) if total else width
+        head = (f"sweep {self.spec.name}: [bold]{finished}/{total}[/] finished  "
+                f"[{'#' * filled}{'.' * (width - filled)}]  done {counts['done']} · skipped {counts['skipped']} · "
+                f"running {counts['running']} · queued {counts['queued']} · "
+                f"{'[red]' if counts['failed'] else ''}failed {counts['failed']}{'[/]' if counts['failed'] else ''}")
+        t = Table("running", "for", "now", box=None, pad_edge=False)
+        now = time.time()
+        for r in self.runs:
+            if r.state == "running":
+                t.add_row(r.cfg.run_id + (" (resumed)" if r.resumed else ""), f"{now - r.started:.0f} s",
+                          _last_line(r.dir / LOG_FILE)[-70:])
+        return Group(head, t) if counts["running"] else Group(head)
+
+    def execute(self) -> SweepSummary:
+        from rich.live import Live
+
+        out = self.opt.out
+        out.mkdir(parents=True, exist_ok=True)
+        lock = open(out / "sweep.lock", "w")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise ForgetfulError(f"another sweep is running in {out} (it holds {out / 'sweep.lock'})") from None
+        for rs in self.runs:
+            if (rs.dir / RESULT_FILE).exists():
+                rs.state = "skipped"
+        skipped = sum(r.state == "skipped" for r in self.runs)
+        pending = [r for r in self.runs if r.state == "queued"]
+        self.console.log(f"sweep {self.spec.name}: {len(self.runs)} runs, {skipped} already finished, "
+                         f"{sum((r.dir / STATE_FILE).exists() for r in pending)} to resume, "
+                         f"{self.parallel} at once -> {out}")
+        interrupted = False
+        old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGHUP)}
+        for s in old:
+            signal.signal(s, _raise_interrupt)
+        try:
+            if pending:
+                self._start_redis()
+                self._start_ray()
+                queue = list(pending)
+                with Live(self._render(), console=self.console, refresh_per_second=2, transient=False) as live:
+                    while queue or any(r.state == "running" for r in self.runs):
+                        for rs in self.runs:
+                            if rs.state == "running" and rs.proc is not None and rs.proc.poll() is not None:
+                                self._finished(rs, rs.proc.returncode)
+                        while queue and sum(r.state == "running" for r in self.runs) < self.parallel:
+                            self._launch(queue.pop(0))
+                        live.update(self._render())
+                        time.sleep(0.5)
+                if not self.console.is_terminal:
+                    self.console.line()
+        except (KeyboardInterrupt, _Interrupted) as e:
+            interrupted = True
+            self.console.log(f"sweep interrupted ({e or 'SIGINT'}): stopping running runs; run the same command "
+                             "again to resume")
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            self._stop_children()
+            self._stop_services()
+            summary = SweepSummary(total=len(self.runs), done=sum(r.state == "done" for r in self.runs),
+                                   skipped=skipped, failed=[r.cfg.run_id for r in self.runs if r.state == "failed"],
+                                   interrupted=interrupted)
+            self._write_status(summary)
+            lock.close()
+        if self.opt.report and any((r.dir / RESULT_FILE).exists() for r in self.runs):
+            from .report import build_report
+
+            written = build_report(out)
+            self.console.log(f"report: {out / 'tables.md'} and {len(written) - 1} plots")
+        return summary
+
+    def _stop_children(self) -> None:
+        live = [r for r in self.runs if r.state == "running" and r.proc is not None]
+        for r in live:
+            r.proc.terminate()
+        deadline = time.time() + 20
+        for r in live:
+            try:
+                r.proc.wait(timeout=max(0.1, deadline - time.time()))
+            except subprocess.TimeoutExpired:
+                r.proc.kill()
+                r.proc.wait()
+            r.state, r.proc = "queued", None
+
+    def _write_status(self, summary: SweepSummary) -> None:
+        data = {"name": self.spec.name, "source": self.spec.source, "total": summary.total,
+                "finished_now": summary.done, "skipped": summary.skipped, "failed": summary.failed,
+                "interrupted": summary.interrupted,
+                "runs": [{"run_id": r.cfg.run_id, "state": r.state, "seconds": round(r.seconds, 1),
+                          "message": r.message} for r in self.runs]}
+        tmp = self.opt.out / "sweep.json.tmp"
+        tmp.write_text(json.dumps(data, indent=1))
+        os.replace(tmp, self.opt.out / "sweep.json")
+
+
+# -- the child process: one run ----------------------------------------------------------------
+
+def _die_with_parent(parent: int) -> None:
+    """Ask Linux to SIGTERM this process when the sweep dies (no orphans running on)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        return
+    if parent and os.getppid() != parent:  # the parent died before prctl took effect
+        sys.exit(143)
+
+
+def run_child(run_dir: Path, redis_url: str, ray_address: str) -> dict:
+    """Run (or resume) the run whose ``config.json`` is in ``run_dir``; returns its result.
+
+    Resume needs the run's data in Redis: when ``state.json`` lists completed rounds but the store
+    has lost the weights of the last one (a Redis that was wiped), the run starts over, and says so.
+    A run that died before completing its first round left partial data: that is dropped first.
+    """
+    from ..estimator.table import WeightsTable
+    from ..runtime.coordinator import Run
+    from ..store import TrajectoryStore, connect
+
+    run_dir = Path(run_dir)
+    cfg = RunConfig.from_dict(json.loads((run_dir / CONFIG_FILE).read_text()))
+    cfg = replace(cfg, redis=redis_url, ray_address=ray_address)
+    client, _ = connect(redis_url)
+    try:
+        store = TrajectoryStore(client, cfg.run_id)
+        latest = WeightsTable(store).latest_version()
+        state_p = run_dir / STATE_FILE
+        completed = []
+        if state_p.exists():
+            completed = json.loads(state_p.read_text()).get("completed_rounds", [])
+        if completed and latest >= max(completed):
+            print(f"resuming after round {max(completed)} (weights version {latest} in the store)", flush=True)
+            return Run.resume(run_dir, {"redis": redis_url, "ray_address": ray_address}, _say).execute()
+        if completed:
+            print(f"state.json lists rounds {completed} but the store has weights version {latest}: "
+                  "its data is gone, starting over", flush=True)
+        removed = store.drop()
+        if removed:
+            print(f"dropped {removed} keys left by an earlier attempt of {cfg.run_id}", flush=True)
+        if state_p.exists():
+            state_p.unlink()
+    finally:
+        client.close()
+    return Run(cfg, run_dir, _say).execute()
+
+
+def _say(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def _main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m forgetful.experiments.sweep")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("child", help="(internal) run one run of a sweep")
+    c.add_argument("run_dir", type=Path)
+    c.add_argument("--redis", required=True)
+    c.add_argument("--ray-address", required=True)
+    c.add_argument("--parent-pid", type=int, default=0)
+    a = ap.parse_args(argv)
+    _die_with_parent(a.parent_pid)
+    try:
+        res = run_child(a.run_dir, a.redis, a.ray_address)
+    except ForgetfulError as e:
+        print(f"error: {e}", flush=True)
+        return 2
+    print(f"[{time.strftime('%H:%M:%S')}] finished: robustness gap {res['robustness_gap']['mean']:.3f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main())

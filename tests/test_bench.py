@@ -1,0 +1,35 @@
+"""`forgetful bench all --quick` runs and reports every figure (presence and sign only, never a time)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+
+def test_bench_all_quick_reports_positive_figures(tmp_path) -> None:
+    env = {**os.environ, "RAY_TMPDIR": str(tmp_path)}
+    p = subprocess.run([sys.executable, "-m", "forgetful.cli", "bench", "all", "--quick", "--json"],
+                       capture_output=True, text=True, timeout=1500, env=env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads(p.stdout)
+    want = {
+        "rollout": ["steps_per_second", "raw_steps_per_second", "naive_steps_per_second", "ratio_vs_raw",
+                    "ratio_vs_naive"],
+        "learner": ["samples_per_second", "bare_samples_per_second", "ratio_vs_bare"],
+        "store": ["ingest_mb_per_second", "raw_mb_per_second", "ratio_vs_raw", "delete_half_of_100k_seconds"],
+        "run": ["seconds", "collect", "train", "publish", "delete", "evaluate"],
+    }
+    for part, keys in want.items():
+        for k in keys:
+            v = res[part][k]
+            assert isinstance(v, (int, float)) and v > 0, (part, k, v)
+    # the MuJoCo environment is measured too
+    assert res["rollout"]["per_env"]["halfcheetah"]["steps_per_second"] > 0
+
+
+def test_bench_rejects_unknown_part() -> None:
+    p = subprocess.run([sys.executable, "-m", "forgetful.cli", "bench", "gpu"], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 2 and "unknown benchmark 'gpu'" in p.stderr and "Traceback" not in p.stderr

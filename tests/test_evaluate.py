@@ -157,3 +157,16 @@ def test_bad_inputs(pend):
     with pytest.raises(ForgetfulError, match="vary"):
         evaluate_returns(pend, sample_eval("pendulum", ("g",), n=2), f)
     assert isinstance(TrueContext(np.ones((2, 2))).estimate(None), np.ndarray)
+
+
+def test_evaluate_sets_matches_per_set_evaluation(pend):
+    from forgetful.evaluate import evaluate_sets
+
+    sets = [sample_eval("pendulum", ("g", "l"), n=3, seed=s) for s in (100, 101)]
+    f = true_context_factory(get_spec("pendulum"), ("g", "l"))
+    both = evaluate_sets(pend, sets, f, episodes=2, seed=4)
+    each = np.stack([evaluate_returns(pend, s, f, episodes=2, seed=4) for s in sets])
+    assert both.shape == (2, 3)
+    np.testing.assert_allclose(both, each, rtol=1e-6)
+    with pytest.raises(ForgetfulError, match="cannot evaluate"):
+        evaluate_sets(pend, [sample_eval("pendulum", ("g",), n=3)], f)

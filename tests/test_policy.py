@@ -158,3 +158,29 @@ def test_tiny_train_mujoco_sac(tmp_path):
     a = pol.act(np.zeros((3, pol.state_dim), np.float32), np.ones((3, 2), np.float32))
     assert a.shape == (3, 6) and np.all(np.abs(a) <= 1.0)
     assert robustness_gap(pol.j_star(), pol.j_star())["mean"] == 0.0
+
+
+def test_training_wrapper_resamples_and_shows_the_context():
+    from forgetful.envs import make, normalise, sample_train
+    from forgetful.policy import ContextResamplingEnv
+
+    ctxs = sample_train("pendulum", ("g", "l"), n=5, seed=0)
+    norm = normalise(get_spec("pendulum"), ("g", "l"), ctxs.values)
+
+    def episode_contexts(seed):
+        env = ContextResamplingEnv(make("pendulum"), ctxs, seed=seed)
+        out = []
+        for k in range(8):
+            obs, _ = env.reset(seed=k)
+            assert obs.shape == (5,)
+            row = int(np.argmin(np.abs(norm - obs[:2]).sum(axis=1)))
+            np.testing.assert_allclose(obs[:2], norm[row], rtol=1e-6)
+            assert env.unwrapped.g == pytest.approx(ctxs.values[row, 0])  # it reached the physics
+            obs2, *_ = env.step(np.zeros(1, np.float32))
+            np.testing.assert_allclose(obs2[:2], obs[:2])  # fixed within the episode
+            out.append(row)
+        return out
+
+    a = episode_contexts(1)
+    assert len(set(a)) > 1  # a new draw per episode
+    assert a == episode_contexts(1)  # seeded

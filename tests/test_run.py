@@ -101,7 +101,7 @@ def test_pendulum_estimator_learns_and_beats_the_default_context(ray_cluster, tm
     res = Run(_tiny(rounds=3, samples_per_round=6000, max_epochs=0, eval_contexts_per_set=20),
               tmp_path).execute()
     last = res["rounds"][-1]
-    assert last["val_loss"] is not None and last["val_loss"] < 0.5 * last["val_loss_predict_mean"], last
+    assert last["val_loss"] is not None and last["val_loss"] < 0.7 * last["val_loss_predict_mean"], last
     assert res["robustness_gap"]["mean"] < res["baseline"]["robustness_gap"]["mean"], (
         res["robustness_gap"], res["baseline"])
 

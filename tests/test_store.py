@@ -145,6 +145,8 @@ def test_add_is_idempotent_by_id(client, run_id):
     batch = make_round(run_id, 1, 20)
     assert s.add(batch) == 20
     assert s.add(batch) == 0 and s.add(batch[:5] + batch[:5]) == 0
+    client.script_flush()  # as after a server restart: the store reloads its script
+    assert s.add(batch[:3]) == 0
     assert s.count() == 20 and s.count_steps() == 20 * 5 and s.count_by_round() == {1: 20}
     # A rewrite with other content replaces the stored value and keeps the sums exact.
     longer = make_trajectory(run_id, 1, batch[3].actor, batch[3].episode, T=9)
@@ -309,6 +311,7 @@ def test_end_round_is_idempotent_and_refuses_inconsistent_calls(client, run_id):
     s.add(make_round(run_id, 2, 10))
     again = s.end_round(1, Deletion.random(0.6))
     assert again == first and again.deleted_ids == first.deleted_ids and s.count() == 30 + 10
+    assert payload_keys(client, s) == s.count()  # deleted payloads were freed
     assert first.deleted_ids == tuple(plan_deletion([(t.id, 1, t.steps) for t in make_round(run_id, 1, 50)],
                                                     Deletion.random(0.6), 2, 1))
     with pytest.raises(StoreError, match="already ended with random"):
@@ -428,6 +431,8 @@ def test_stats_and_cli_json(server, client, run_id):
     data = json.loads(out.stdout)
     assert [r["run_id"] for r in data["runs"]] == [run_id]
     assert data["runs"][0]["by_origin_round"] == st["by_origin_round"] and data["used_memory_bytes"] > 0
+    if server.binary == BINARIES["debian"]:
+        return  # the CLI's error and table paths do not depend on the server: checked once
     out = subprocess.run([str(FORGETFUL), "store", "stats", "--redis", server.url, "--run", "nope"],
                          capture_output=True, text=True, timeout=60, env=env)
     assert out.returncode == 2 and out.stderr.startswith("error: run 'nope'") and "Traceback" not in out.stderr
@@ -449,8 +454,11 @@ def test_full_store_with_noeviction_fails_loudly_and_stays_consistent(run_id):
                 batch = make_round(run_id, 1, 8, start_episode=8 * b, T=400, obs_dim=17)
                 stored += s.add(batch)
         assert stored > 0
-        assert s.count() == stored == len(s.read()) == sum(s.count_by_round().values())
-        assert s.skipped_corrupt == 0 and payload_keys(c, s) == stored
+        # Everything acknowledged is there; a partly stored last batch is indexed and counted too.
+        n = s.count()
+        assert stored <= n < stored + 8 and n == len(s.read()) == sum(s.count_by_round().values())
+        assert s.skipped_corrupt == 0 and payload_keys(c, s) >= n
+        assert c.info("stats")["evicted_keys"] == 0
 
 
 def test_server_restart_with_aof_loses_nothing_acknowledged(run_id):
@@ -499,3 +507,19 @@ def test_tls_server_with_throwaway_certificate(tmp_path, run_id):
         # Without the CA the certificate is not trusted: a clear error, not a plaintext fallback.
         with pytest.raises(StoreError, match="cannot reach|cannot be used"):
             connect(f"rediss://127.0.0.1:{e.port}?ssl_cert_reqs=required")
+
+
+def test_payloads_of_a_boundary_whose_caller_died_are_freed_later(client, run_id):
+    from forgetful.store.deletion import seed_words
+
+    s = new_store(client, run_id, seed=1)
+    s.add(make_round(run_id, 1, 40))
+    # Only the atomic script, as if the process died before freeing the payloads.
+    d = Deletion.random(0.5)
+    s._end(keys=s.keys.end_keys, args=[1, d.name, repr(d.alpha), repr(1 - d.alpha), *seed_words(1, 1, d.name), 1])
+    assert s.count() == 20 and payload_keys(client, s) == 40 and len(s.read()) == 20
+    served = s.read([t.id for t in make_round(run_id, 1, 40)])  # deleted ids are not served
+    assert sorted(t.id for t in served) == sorted(s.ids())
+    s.add(make_round(run_id, 2, 10))
+    s.end_round(2, Deletion.none())
+    assert payload_keys(client, s) == s.count() == 30

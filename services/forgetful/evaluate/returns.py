@@ -193,6 +193,10 @@ def evaluate_sets(policy: ActingPolicy, sets: Sequence[ContextSet], provider_fac
     Context ``i`` of every set draws its episodes' reset seeds from index ``i`` (as if each set were
     evaluated alone); J* and every J_pi are computed this way, so they share initial states.
     """
+    for s in sets:
+        if tuple(s.features) != tuple(policy.features) or s.env != policy.env:
+            raise ForgetfulError(f"a set of {s.env} {s.features} cannot evaluate a policy of "
+                                 f"{policy.env} {tuple(policy.features)}")
     sizes = {len(s) for s in sets}
     if len(sizes) != 1:
         raise ForgetfulError(f"evaluation sets must have equal sizes; got {sorted(sizes)}")

@@ -253,6 +253,12 @@ def _plt():
     return plt
 
 
+def _integer_x(ax) -> None:
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+
+
 def _empty(ax, text="no runs"):
     ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="gray")
     ax.set_xticks([]), ax.set_yticks([])
@@ -299,6 +305,7 @@ def plot_store_by_origin(entries: list[Entry], estimator: str, path: Path) -> No
             h = np.array([float((r.get("store_by_origin_round") or {}).get(str(o), 0)) for r in ex.rounds])
             a1.bar(rounds, h, bottom=bottom, label=f"from round {o}")
             bottom += h
+        _integer_x(a1)
         a1.set_xlabel("round (learner's view: after collection, before deletion)"), a1.set_ylabel("trajectories held")
         a1.set_title(f"{ex.envkey} {ex.estimator} random alpha {_alpha_s(ex.alpha)} seed {ex.seed}", fontsize=9)
         a1.legend(fontsize=7)
@@ -322,6 +329,7 @@ def plot_store_by_origin(entries: list[Entry], estimator: str, path: Path) -> No
         a2.plot(xx, a ** xx, ls="--", color=line.get_color(), label=f"alpha^age, {_alpha_s(a)}")
         drew = True
     if drew:
+        _integer_x(a2)
         a2.set_xlabel("age in rounds"), a2.set_ylabel("fraction of a round's trajectories still held")
         a2.set_title("survival under random deletion (all runs)", fontsize=9)
         a2.legend(fontsize=6, ncol=2)
@@ -341,7 +349,7 @@ def plot_val_loss(entries: list[Entry], path: Path) -> None:
     for ax, env in zip(axes[0], envs):
         drew = False
         sel = [e for e in entries if e.envkey == env]
-        for est in _order({e.estimator for e in sel}, ESTIMATOR_ORDER):
+        for ci, est in enumerate(_order({e.estimator for e in sel}, ESTIMATOR_ORDER)):
             for key, ls in (("val_loss", "-"), ("train_loss", ":")):
                 per: dict[int, list[float]] = defaultdict(list)
                 for e in sel:
@@ -354,10 +362,11 @@ def plot_val_loss(entries: list[Entry], path: Path) -> None:
                 if per:
                     x = sorted(per)
                     ax.plot(x, [np.mean(per[k]) for k in x], ls=ls, marker="o" if ls == "-" else None,
-                            label=f"{est} {'val' if key == 'val_loss' else 'train'}")
+                            color=f"C{ci}", label=f"{est} {'val' if key == 'val_loss' else 'train'}")
                     drew = True
         if drew:
             ax.set_yscale("log"), ax.set_xlabel("round"), ax.set_ylabel("MSE (normalised context)")
+            _integer_x(ax)
             ax.legend(fontsize=6)
         else:
             _empty(ax)

@@ -162,6 +162,7 @@ def parse_sweep(data, source: str = "<sweep>", check_policies: bool = True) -> S
         raise SweepConfigError(f"{source}: parallel={parallel!r} must be a positive integer")
 
     runs: dict[str, RunConfig] = {}
+    wheres: dict[tuple, str] = {}
     for bi, block in enumerate(blocks, 1):
         where = f"{source}: grid block {bi}"
         if not isinstance(block, dict) or not block:
@@ -178,15 +179,21 @@ def parse_sweep(data, source: str = "<sweep>", check_policies: bool = True) -> S
             try:
                 cfg = RunConfig(**d).validated()
                 cfg = replace(cfg, run_id=sweep_run_id(cfg)).validated()
-                if check_policies:
-                    from ..runtime.coordinator import resolve_policy_dir
-
-                    resolve_policy_dir(cfg)
-            except ForgetfulError as e:
-                raise SweepConfigError(f"{where} ({label}): {e}") from None
-            except (TypeError, ValueError) as e:
+            except (ForgetfulError, TypeError, ValueError) as e:
                 raise SweepConfigError(f"{where} ({label}): {e}") from None
             runs.setdefault(cfg.run_id, cfg)
+            wheres.setdefault((cfg.env, cfg.features, cfg.policy), f"{where} ({label})")
+    if check_policies:  # after every value is checked: a missing policy is the costlier fix
+        from ..runtime.coordinator import resolve_policy_dir
+
+        for cfg in runs.values():
+            key = (cfg.env, cfg.features, cfg.policy)
+            if key in wheres:
+                try:
+                    resolve_policy_dir(cfg)
+                except ForgetfulError as e:
+                    raise SweepConfigError(f"{wheres[key]}: {e}") from None
+                del wheres[key]
     name = data.get("name") or Path(source).stem
     if not isinstance(name, str):
         raise SweepConfigError(f"{source}: name={name!r} must be a string")
@@ -238,7 +245,7 @@ class SweepOptions:
 class RunStatus:
     cfg: RunConfig
     dir: Path
-    state: str = "queued"  # queued, running, done, skipped, failed
+    state: str = "queued"  # queued, running, done, skipped, failed, interrupted
     proc: subprocess.Popen | None = None
     started: float = 0.0
     seconds: float = 0.0
@@ -322,18 +329,8 @@ class Sweep:
         rdir = self.opt.out / "redis"
         rdir.mkdir(parents=True, exist_ok=True)
         info = rdir / "server.json"
-        if info.exists():  # a server left running by a sweep that was killed: stop it, keep its file
-            try:
-                pid = int(json.loads(info.read_text())["pid"])
-                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
-                if "redis" in cmd and str(rdir) in cmd:
-                    os.kill(pid, signal.SIGTERM)
-                    for _ in range(100):
-                        if not Path(f"/proc/{pid}").exists():
-                            break
-                        time.sleep(0.1)
-            except (OSError, ValueError, KeyError):
-                pass
+        if info.exists():  # a server left running by a sweep that was killed: shut it down (AOF synced)
+            self._shutdown_orphan(info, rdir)
         # The server's own --dir comes last on its command line, so the AOF lives in DIR/redis and a
         # restarted sweep reloads it (the runs that were interrupted need their data back).
         self._redis = EmbeddedRedis(appendonly=True, appendfsync="everysec", tcp=True,
@@ -341,6 +338,24 @@ class Sweep:
         self._redis_url = self._redis.url
         pid = getattr(getattr(self._redis, "_proc", None), "pid", None)
         info.write_text(json.dumps({"pid": pid, "url": self._redis_url}))
+
+    @staticmethod
+    def _shutdown_orphan(info: Path, rdir: Path) -> None:
+        """Stop the server ``info`` names if it is still up and really serves ``rdir`` (redis-server
+        rewrites its process title, so the check asks the server for its ``dir``)."""
+        import redis
+
+        try:
+            url = json.loads(info.read_text())["url"]
+            c = redis.Redis.from_url(url, socket_connect_timeout=2, socket_timeout=5)
+            if Path(c.config_get("dir").get("dir", "")).resolve() == rdir.resolve():
+                try:
+                    c.shutdown()
+                except redis.ConnectionError:
+                    pass  # the server closes the connection as it exits
+                time.sleep(0.5)
+        except (OSError, ValueError, KeyError, redis.RedisError):
+            pass
 
     def _start_ray(self) -> None:
         if self._ray_address:
@@ -464,12 +479,15 @@ class Sweep:
                          f"{self.parallel} at once -> {out}")
         interrupted = False
         old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGHUP)}
-        for s in old:
-            signal.signal(s, _raise_interrupt)
         try:
             if pending:
                 self._start_redis()
                 self._start_ray()
+            # After ray.init, which installs its own (process-ending) SIGTERM handler: a SIGTERM must
+            # reach our cleanup, which stops the runs and shuts Redis down with its AOF synced.
+            for s in old:
+                signal.signal(s, _raise_interrupt)
+            if pending:
                 queue = list(pending)
                 with Live(self._render(), console=self.console, refresh_per_second=2, transient=False) as live:
                     while queue or any(r.state == "running" for r in self.runs):
@@ -514,14 +532,17 @@ class Sweep:
             except subprocess.TimeoutExpired:
                 r.proc.kill()
                 r.proc.wait()
-            r.state, r.proc = "queued", None
+            if (r.dir / RESULT_FILE).exists():  # it had finished (result.json is written atomically)
+                self._finished(r, 0)
+            else:
+                r.state, r.proc, r.seconds = "interrupted", None, time.time() - r.started
 
     def _write_status(self, summary: SweepSummary) -> None:
         data = {"name": self.spec.name, "source": self.spec.source, "total": summary.total,
                 "finished_now": summary.done, "skipped": summary.skipped, "failed": summary.failed,
                 "interrupted": summary.interrupted,
-                "runs": [{"run_id": r.cfg.run_id, "state": r.state, "seconds": round(r.seconds, 1),
-                          "message": r.message} for r in self.runs]}
+                "runs": [{"run_id": r.cfg.run_id, "state": r.state, "started": r.started or None,
+                          "seconds": round(r.seconds, 1), "message": r.message} for r in self.runs]}
         tmp = self.opt.out / "sweep.json.tmp"
         tmp.write_text(json.dumps(data, indent=1))
         os.replace(tmp, self.opt.out / "sweep.json")

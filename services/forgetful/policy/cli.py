@@ -15,8 +15,9 @@ def train_policy_cmd(
     env: str = typer.Option(..., "--env", help="Environment (see `forgetful envs`)."),
     features: str = typer.Option(..., "--features", help="Varied context features, comma separated, e.g. g,l."),
     out: Path = typer.Option(..., "--out", help="Artifact folder to write."),
-    algo: Optional[str] = typer.Option(None, "--algo", help="ppo, ddpg, td3, sac, dqn (gymnasium envs) or brax-ppo (Brax envs) "
-                                       "(default: the environment's reference algorithm)."),
+    algo: Optional[str] = typer.Option(
+        None, "--algo", help="ppo, ddpg, td3, sac, dqn (gymnasium envs) or brax-ppo (Brax envs); "
+                             "default: the environment's reference algorithm."),
     steps: Optional[int] = typer.Option(None, "--steps", help="Environment steps (default: rl-zoo x (2F+1))."),
     seed: int = typer.Option(0, "--seed", help="Seed of contexts, networks and envs."),
     train_contexts: int = typer.Option(300, "--train-contexts", help="Number of training contexts."),

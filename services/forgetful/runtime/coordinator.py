@@ -21,6 +21,8 @@ import json
 import logging
 import os
 import platform
+import signal
+import threading
 import time
 from contextlib import ExitStack
 from importlib import metadata
@@ -58,6 +60,17 @@ def resolve_policy_dir(cfg: RunConfig) -> Path:
     if m.get("env") != cfg.env or tuple(m.get("features", ())) != tuple(cfg.features):
         raise ForgetfulError(f"policy folder {d} is for env {m.get('env')!r} features "
                              f"{','.join(m.get('features', ()))!r}, not {cfg.env!r} {','.join(cfg.features)!r}")
+    return d
+
+
+def _public_config(cfg: RunConfig) -> dict:
+    """The config as written to state.json and result.json: a password in the Redis URL is masked
+    (files on disk get copied around; secrets belong in the environment)."""
+    from ..store import redact_url
+
+    d = cfg.to_dict()
+    if d.get("redis"):
+        d["redis"] = redact_url(d["redis"])
     return d
 
 
@@ -118,7 +131,7 @@ class Run:
         self.cfg = cfg.validated()
         self.out = Path(out)
         self.progress = progress or (lambda msg: None)
-        self.state: dict = {"config": self.cfg.to_dict(), "completed_rounds": [], "rounds": []}
+        self.state: dict = {"config": _public_config(self.cfg), "completed_rounds": [], "rounds": []}
 
     @classmethod
     def resume(cls, out: Path, overrides: dict | None = None, progress=None) -> "Run":
@@ -128,11 +141,14 @@ class Run:
         state = json.loads(p.read_text())
         d = dict(state["config"])
         d.update({k: v for k, v in (overrides or {}).items() if v not in (None, "")})
+        if "***" in str(d.get("redis", "")):
+            raise ForgetfulError(f"--resume {out}: the run's Redis URL was saved without its password "
+                                 f"({d['redis']}); give it again with --redis URL (or $FORGETFUL_REDIS_URL)")
         run = cls(RunConfig.from_dict(d), out, progress)
         if run.cfg.run_id != state["config"]["run_id"]:
             raise ForgetfulError("--resume: the settings given change the run's identity; drop them")
         run.state = state
-        run.state["config"] = run.cfg.to_dict()
+        run.state["config"] = _public_config(run.cfg)
         # The store may hold part of a round the previous attempt did not finish: that is expected
         # (collection is deterministic and writes are idempotent), not a clash with another run.
         run.state["resumed_from_store"] = True
@@ -195,9 +211,16 @@ class Run:
                 self.progress(f"metrics on http://127.0.0.1:{port}/metrics")
             metrics.planned(cfg.rounds, cfg.samples_per_round)
 
+            before = signal.getsignal(signal.SIGTERM) if _main_thread() else None
             ray, owns = _ray_init(cfg)
             if owns:
                 stack.callback(ray.shutdown)
+            if before is not None:
+                # ray.init makes SIGTERM a bare sys.exit; a run treats it like Ctrl-C instead (a
+                # KeyboardInterrupt: the phase is abandoned, actors and cluster shut down, state.json
+                # keeps the completed rounds for --resume), and restores the handler it found.
+                signal.signal(signal.SIGTERM, _sigterm_interrupt)
+                stack.callback(signal.signal, signal.SIGTERM, before)
             ident = estimator_identity(cfg.run_id, cfg.env, cfg.features, cfg.estimator, cfg.history, policy)
             tcfg = TrainConfig.for_arch(cfg.estimator, seed=cfg.seed,
                                         **({"max_epochs": cfg.max_epochs} if cfg.max_epochs else {}))
@@ -313,7 +336,7 @@ class Run:
         total_steps = sum(e["collected_steps"] for e in rounds)
         train_s = sum(e["phase_seconds"]["train"] for e in rounds)
         result = {
-            "config": self.cfg.to_dict(),
+            "config": _public_config(self.cfg),
             "run_id": cfg.run_id,
             "policy": {"dir": str(policy_dir), "algo": policy.manifest.get("algo")},
             "robustness_gap": evaluation["robustness_gap"],
@@ -436,6 +459,14 @@ PHASE_ATTEMPTS = 4
 COLLECT_ATTEMPTS = 3
 #: Replacements of dead actors in one run (beyond Ray's own restarts of each).
 MAX_REPLACEMENTS = 4
+
+
+def _main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
+
+
+def _sigterm_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def _one_line(text: str) -> str:

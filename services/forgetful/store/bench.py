@@ -33,9 +33,32 @@ def _trajs(run_id: str, n: int, T: int, obs_dim: int, act_dim: int, round: int =
     return out
 
 
-def run_store_bench(quick: bool = False, url: str | None = None, reps: int = 3) -> dict:
-    """Measure the store; returns a JSON-ready dict of figures (see the module docstring)."""
-    client, embedded = connect(url)
+def run_store_bench(quick: bool = False, url: str | None = None, reps: int = 3, binary: str | None = None) -> dict:
+    """Measure the store; returns a JSON-ready dict of figures (see the module docstring).
+
+    ``url``: an external server (default: a new embedded one, from ``binary`` if given).
+    """
+    client, embedded = connect(url, embedded_options={"binary": binary} if binary else None)
+    server_proc = None
+    if embedded is not None:
+        try:
+            import psutil
+
+            server_proc = psutil.Process(embedded.pid)
+        except Exception:  # psutil missing: CPU figures are left out
+            server_proc = None
+
+    def cpu() -> tuple[float, float | None]:
+        """(this process's CPU seconds, the embedded server's CPU seconds or None)."""
+        srv = None
+        if server_proc is not None:
+            t = server_proc.cpu_times()
+            srv = t.user + t.system
+        return time.process_time(), srv
+
+    def cpu_delta(a, b) -> tuple[float, float | None]:
+        return b[0] - a[0], (b[1] - a[1]) if a[1] is not None else None
+
     try:
         info = client.info("server")
         n_ingest = 300 if quick else 2000
@@ -45,11 +68,12 @@ def run_store_bench(quick: bool = False, url: str | None = None, reps: int = 3) 
         payloads = [encode(t) for t in trajs]
         mb = sum(len(p) for p in payloads) / 1e6
 
-        raw_times, ingest_times = [], []
+        raw_times, ingest_times, raw_cpu, ingest_cpu = [], [], [], []
         store = TrajectoryStore(client, "bench-ingest", seed=0, batch_size=batch)
         for _ in range(reps):
             client.delete("bench-raw")
             keys = [f"bench-raw:{i}" for i in range(n_ingest)]
+            c0 = cpu()
             t0 = time.perf_counter()
             for a in range(0, n_ingest, batch):
                 pipe = client.pipeline(transaction=False)
@@ -57,14 +81,17 @@ def run_store_bench(quick: bool = False, url: str | None = None, reps: int = 3) 
                     pipe.set(k, p)
                 pipe.execute()
             raw_times.append(time.perf_counter() - t0)
+            raw_cpu.append(cpu_delta(c0, cpu()))
             for a in range(0, n_ingest, 500):
                 client.delete(*keys[a:a + 500])
 
             store.drop()
             store.declare_schema(TrajectorySchema.of(trajs[0]))
+            c0 = cpu()
             t0 = time.perf_counter()
             store.add(trajs)  # batches of `batch`, as the raw loop above
             ingest_times.append(time.perf_counter() - t0)
+            ingest_cpu.append(cpu_delta(c0, cpu()))
         t_raw, t_ing = statistics.median(raw_times), statistics.median(ingest_times)
 
         read_times = []
@@ -90,14 +117,15 @@ def run_store_bench(quick: bool = False, url: str | None = None, reps: int = 3) 
             t0 = time.perf_counter()
             ds.add(small)
             fill = time.perf_counter() - t0
+            c0 = cpu()
             t0 = time.perf_counter()
             rep = ds.end_round(1, Deletion.random(1.0 - frac))
-            deletion[label] = (time.perf_counter() - t0, rep.deleted, fill)
+            deletion[label] = (time.perf_counter() - t0, rep.deleted, fill, cpu_delta(c0, cpu()))
             assert ds.count() == n_del - rep.deleted
             if label == "half":
                 t0 = time.perf_counter()
                 rep2 = ds.end_round(2, Deletion.stale(0.5))
-                deletion["stale_half_of_remaining"] = (time.perf_counter() - t0, rep2.deleted, 0.0)
+                deletion["stale_half_of_remaining"] = (time.perf_counter() - t0, rep2.deleted, 0.0, None)
             ds.drop()
 
         label = "100k" if not quick else "10k"
@@ -127,10 +155,28 @@ def run_store_bench(quick: bool = False, url: str | None = None, reps: int = 3) 
             "delete_population": label,
             "delete_microseconds_per_deleted_trajectory": 1e6 * deletion["half"][0] / max(1, deletion["half"][1]),
             "load_average_1min": os.getloadavg()[0],
+            # CPU seconds (client process + embedded server), which oversubscribed cores do not
+            # inflate the way they inflate wall-clock time: what the work costs on idle cores.
+            "ingest_cpu_microseconds_per_trajectory": _per(ingest_cpu, n_ingest),
+            "raw_cpu_microseconds_per_trajectory": _per(raw_cpu, n_ingest),
+            "delete_half_cpu_seconds": _sum_cpu(deletion["half"][3]),
+            "delete_tenth_cpu_seconds": _sum_cpu(deletion["tenth"][3]),
         }
     finally:
         if embedded is not None:
             embedded.stop()
+
+
+def _sum_cpu(d) -> dict:
+    client, server = d
+    return {"client": client, "server": server}
+
+
+def _per(samples, n) -> dict:
+    client = statistics.median(c for c, _ in samples) * 1e6 / n
+    servers = [s for _, s in samples if s is not None]
+    server = statistics.median(servers) * 1e6 / n if servers else None
+    return {"client": client, "server": server, "total": client + (server or 0.0)}
 
 
 def _s(v: object) -> str:
@@ -138,7 +184,12 @@ def _s(v: object) -> str:
 
 
 if __name__ == "__main__":
+    import argparse
     import json
-    import sys
 
-    print(json.dumps(run_store_bench(quick="--quick" in sys.argv), indent=1))
+    ap = argparse.ArgumentParser(description="Benchmark the trajectory store.")
+    ap.add_argument("--quick", action="store_true", help="small counts (10,000 for the deletion)")
+    ap.add_argument("--redis", default=None, help="external server URL (default: embedded)")
+    ap.add_argument("--binary", default=None, help="redis-server binary for the embedded server")
+    a = ap.parse_args()
+    print(json.dumps(run_store_bench(quick=a.quick, url=a.redis, binary=a.binary), indent=1))

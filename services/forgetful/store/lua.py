@@ -183,11 +183,11 @@ return {report, joined}
 # id in ARGV. A payload whose id is (again) in the index is kept: a writer may legitimately have
 # stored that id since, and the index is the truth. Returns the number of keys freed.
 FREE = r"""
-local freed = 0
+local sc = redis.call('ZMSCORE', KEYS[1], unpack(ARGV))
+local gone = {}
 for i = 1, #ARGV do
-  if not redis.call('ZSCORE', KEYS[1], ARGV[i]) then
-    freed = freed + redis.call('UNLINK', KEYS[1 + i])
-  end
+  if not sc[i] then gone[#gone + 1] = KEYS[1 + i] end
 end
-return freed
+if #gone == 0 then return 0 end
+return redis.call('UNLINK', unpack(gone))
 """

@@ -115,7 +115,7 @@ class TrajectoryStore:
         self.skipped_corrupt = 0
         """Undecodable or off-schema entries this object has skipped while reading."""
         self.corrupt_keys: list[str] = []
-        """Where they were, as ``KEY[id]``."""
+        """Where they were: the payload keys of the skipped entries."""
 
     def __repr__(self) -> str:
         return f"TrajectoryStore(run_id={self.run_id!r}, seed={self.seed})"
@@ -157,11 +157,12 @@ class TrajectoryStore:
         """Store ``trajs``; returns how many ids were new (rewrites replace, never duplicate).
 
         All trajectories are checked against the schema first: one bad trajectory stores nothing.
-        Each batch (``batch_size`` trajectories or ``batch_bytes``) becomes visible at once, when its
-        index script runs, so a concurrent round boundary sees a batch entirely or not at all. A trajectory that is not
-        stored and whose origin round has already ended is refused (a late or replayed write: it
-        would escape that round's deletion, or bring a deleted trajectory back); it is left out of
-        the returned count, logged, and counted in ``stats()['refused_late_writes']``.
+        Each batch (``batch_size`` trajectories or ``batch_bytes``) becomes visible at once, when
+        its index script runs, so a concurrent round boundary sees a batch entirely or not at all.
+        A trajectory that is not stored and whose origin round has already ended is refused (a
+        late or replayed write: it would escape that round's deletion, or bring a deleted
+        trajectory back); it is left out of the returned count, logged, and counted in
+        ``stats()['refused_late_writes']``.
         """
         trajs = list(trajs)
         if not trajs:
@@ -214,19 +215,19 @@ class TrajectoryStore:
         payloads = self._encode_batch(trajs)
         args: list = []
         keys = [self.keys.idx, self.keys.count, self.keys.stat]
-        mapping = {}
+        writes = []  # one per trajectory, duplicates included (the script pairs KEYS and ARGV)
         for t, p in zip(trajs, payloads):
             tid = t.id
-            mapping[self.keys.payload(tid)] = p
+            writes.append((self.keys.payload(tid), p))
             args += [tid, int(t.round), t.steps, index_score(t.round, t.steps)]
-        keys += list(mapping)
+        keys += [k for k, _ in writes]
         # No MULTI: the payload SETs run as they stream in (a transaction would hold them until
         # EXEC and double the wait), and the index script is the commit point - atomic, and it
         # indexes only payloads that are really there. A payload whose index step never ran is
         # invisible to readers and counts (no index entry) and is indexed by a retry.
         for attempt in (0, 1):
             pipe = self.client.pipeline(transaction=False)
-            for key, p in mapping.items():
+            for key, p in writes:
                 pipe.set(key, p)
             pipe.evalsha(self._index.sha, len(keys), *keys, *args)
             try:
@@ -237,20 +238,23 @@ class TrajectoryStore:
                     raise
                 self.client.script_load(lua.INDEX)  # a restarted or flushed server
             except OutOfMemoryError as e:
-                raise StoreError(f"Redis is out of memory (maxmemory reached, noeviction) storing run "
-                                 f"{self.run_id!r}: {e}. The first {stored_before} trajectories of this call "
-                                 "were stored, this batch was not; raise maxmemory or free space, then "
-                                 "retry (writes are idempotent)") from None
+                raise self._oom(e, stored_before) from None
             except ResponseError as e:
                 if "OOM" in str(e):
-                    raise StoreError(f"Redis is out of memory storing run {self.run_id!r}: {e}; "
-                                     f"{stored_before} trajectories of this call were stored, this batch "
-                                     "was not") from None
+                    raise self._oom(e, stored_before) from None
                 raise
         new, late = int(res[-1][0]), int(res[-1][1])
         if late:
             log.warning("run %s: refused %d trajectories of rounds that have already ended", self.run_id, late)
         return new
+
+    def _oom(self, e: Exception, stored_before: int) -> StoreError:
+        why = str(e).split("caused error: ")[-1]  # without redis-py's echo of the command and its bytes
+        return StoreError(f"Redis is out of memory (maxmemory reached; noeviction refuses writes) storing run "
+                          f"{self.run_id!r}: {why} The first {stored_before} trajectories of this add() were "
+                          "stored; of the failed batch, only trajectories whose payload fitted may be, and "
+                          "every stored one is indexed and counted. Raise maxmemory or free space, then retry "
+                          "(writes are idempotent)")
 
     # -- counting ---------------------------------------------------------------------------
     def _counts(self) -> dict[str, int]:
@@ -354,8 +358,10 @@ class TrajectoryStore:
 
         Random and stale delete exactly round((1-alpha) N) of the N trajectories stored at that
         instant (see :mod:`forgetful.store.deletion` for the plan); uniform and none delete nothing.
-        A write that races with the boundary lands wholly before it (and may be deleted) or wholly
-        after it (and is kept). Calling it again for the same round changes nothing and returns
+        A batch written concurrently becomes visible wholly before the boundary (and may be
+        deleted) or wholly after it (and is kept). The deletion is the atomic removal from the
+        index; the payloads are freed right after (a later boundary finishes that if this process
+        dies in between). Calling it again for the same round changes nothing and returns
         the recorded report; a different strategy for an ended round, a round not after the last
         ended one, or another run seed than earlier boundaries used is refused.
         """
@@ -371,8 +377,8 @@ class TrajectoryStore:
             raise StoreError(f"run {self.run_id!r}: cannot end round {round}: {e}") from None
         rep = json.loads(report_raw)
         joined = _s(joined)
-        if joined:
-            self._free_payloads(int(round), joined.split("\n"))
+        if joined and self.client.hget(self.keys.stat, "gc_round") == str(int(round)).encode():
+            self._free_payloads(int(round), joined.split("\n"))  # fresh boundary: free its payloads
         result = RoundDeletion(round=int(rep["round"]), strategy=rep["strategy"], alpha=float(rep["alpha"]),
                                before=int(rep["before"]), deleted=int(rep["deleted"]),
                                remaining=int(rep["remaining"]),

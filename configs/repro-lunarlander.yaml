@@ -1,0 +1,29 @@
+# The LunarLander half of the reproduction, same scale as configs/repro-pendulum.yaml.
+# NOT run for docs/results.md: its policy landed after the pendulum sweep had taken the machine's
+# CPU budget. Evaluation costs about 3x pendulum's (episodes up to 1000 steps).
+#   forgetful sweep configs/repro-lunarlander.yaml --out /tmp/repro-lunarlander
+name: repro-lunarlander
+parallel: 2
+settings:
+  env: lunarlander
+  features: GRAVITY_X,GRAVITY_Y
+  rounds: 4
+  samples_per_round: 5000
+  eval_contexts_per_set: 10
+  eval_episodes: 10
+  actors: 1
+grid:
+  - &random
+    seed: 0
+    estimator: [mlp-wide, mlp-narrow, lstm, gru]
+    deletion: random
+    alpha: [0.5, 0.8, 0.9, 1.0]
+  - &strategies
+    seed: 0
+    estimator: [mlp-wide, mlp-narrow, lstm, gru]
+    deletion: [stale, uniform]
+    alpha: 0.8
+  - {<<: *random, seed: 1}
+  - {<<: *strategies, seed: 1}
+  - {<<: *random, seed: 2}
+  - {<<: *strategies, seed: 2}

@@ -1,0 +1,294 @@
+"""Faults actually injected into real runs: a real local Ray cluster, real redis-server processes.
+
+Each test makes one fault happen during a tiny run (2 rounds x 2000 steps) and checks, from
+result.json and from the store itself, that nothing was lost, duplicated or published twice; the
+uninterrupted run with the same seed (``baseline``) is the reference wherever the components are
+deterministic. docs/reliability.md lists what each test shows.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from faultkit import RUN_ID, ProcessKiller, arm_on, check_store_consistent, tiny, tiny_cli_args
+from forgetful.errors import ForgetfulError
+from forgetful.estimator.table import WeightsTable
+from forgetful.estimator.weights import parse_manifest
+from forgetful.runtime.coordinator import Run
+from forgetful.store import EmbeddedRedis, TrajectoryStore, connect
+
+ray = pytest.importorskip("ray")
+
+
+@pytest.fixture(scope="module")
+def ray_cluster(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("ray")
+    ray.init(num_cpus=3, include_dashboard=False, _temp_dir=str(tmp), log_to_driver=False)
+    yield tmp
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def baseline(ray_cluster, tmp_path_factory):
+    """The uninterrupted run (its own Redis, kept for the comparisons)."""
+    server = EmbeddedRedis(tcp=True)
+    out = tmp_path_factory.mktemp("baseline")
+    res = Run(tiny(redis=server.url), out).execute()
+    client = server.client()
+    store = TrajectoryStore(client, RUN_ID)
+    snap = {"ids": store.ids(), "by_round": store.count_by_round()}
+    yield res, snap
+    client.close()
+    server.stop()
+
+
+def _same_as_baseline(res: dict, store, baseline, j_pi: bool = True) -> None:
+    base, snap = baseline
+    assert store.ids() == snap["ids"], "surviving trajectory ids differ from the uninterrupted run"
+    assert store.count_by_round() == snap["by_round"]
+    for a, b in zip(res["rounds"], base["rounds"]):
+        for k in ("collected_trajectories", "collected_steps", "store_by_origin_round", "deleted_trajectories",
+                  "trained_trajectories", "weights_version"):
+            assert a[k] == b[k], (k, a[k], b[k])
+        for k in ("train_loss", "val_loss"):
+            if b[k] is None:
+                assert a[k] is None, (k, a[k])
+            else:
+                assert a[k] == pytest.approx(b[k], rel=1e-6, abs=1e-9), (k, a[k], b[k])
+    if j_pi:
+        assert [e["j_pi"] for e in res["eval"]] == pytest.approx([e["j_pi"] for e in base["eval"]], rel=1e-6)
+
+
+def _versions_once(table: WeightsTable, rounds: int) -> None:
+    """Versions 1..rounds present exactly once (each manifest names its own version), none beyond."""
+    assert table.latest_version() == rounds
+    client = table.client
+    keys = sorted(k.decode() for k in client.scan_iter(match=f"fg:{{{RUN_ID}}}:meta:weights:*:manifest"))
+    assert len(keys) == rounds, keys
+    for v in range(1, rounds + 1):
+        manifest, _ = table.get(v)
+        assert parse_manifest(manifest).version == v
+
+
+@pytest.fixture()
+def server():
+    s = EmbeddedRedis(tcp=True, appendonly=True, appendfsync="always")
+    yield s
+    s.stop()
+
+
+def test_rollout_actor_killed_mid_collect(ray_cluster, baseline, server, tmp_path) -> None:
+    killer = ProcessKiller("ray::RolloutWorker.collect")
+    progress = arm_on("round 2/2: collect", killer.armed)
+    killer.start()
+    res = Run(tiny(redis=server.url), tmp_path, progress).execute()
+    killer.done.set()
+    killer.join(5)
+    assert killer.killed is not None, f"no collecting actor was caught (saw {killer.seen_titles})"
+    assert not psutil.pid_exists(killer.killed) or psutil.Process(killer.killed).status() == psutil.STATUS_ZOMBIE
+    on_disk = json.loads((tmp_path / "result.json").read_text())
+    r2 = on_disk["rounds"][1]
+    assert r2["collected_steps"] == 2000
+    assert r2["faults"]["restarted_actors"] + r2["faults"]["replaced_actors"] >= 1, r2["faults"]
+    client = server.client()
+    store = TrajectoryStore(client, RUN_ID)
+    check_store_consistent(store)
+    _same_as_baseline(on_disk, store, baseline)
+    client.close()
+
+
+def test_learner_killed_mid_training(ray_cluster, baseline, server, tmp_path) -> None:
+    killer = ProcessKiller("ray::Learner.train")
+    progress = arm_on("round 2/2: train", killer.armed)
+    killer.start()
+    res = Run(tiny(redis=server.url), tmp_path, progress).execute()
+    killer.done.set()
+    killer.join(5)
+    assert killer.killed is not None, f"the learner was not caught training (saw {killer.seen_titles})"
+    r2 = res["rounds"][1]
+    assert r2["faults"]["restarted_actors"] + r2["faults"]["replaced_actors"] >= 1, r2["faults"]
+    client = server.client()
+    store = TrajectoryStore(client, RUN_ID)
+    _versions_once(WeightsTable(store), 2)
+    check_store_consistent(store)
+    # The restarted learner warm-started from version 1: round 2's losses equal the baseline's
+    # (a cold start from fresh weights would not reproduce them).
+    _same_as_baseline(res, store, baseline)
+    client.close()
+
+
+def test_redis_killed_and_restarted_mid_collect(ray_cluster, baseline, server, tmp_path, caplog) -> None:
+    """SIGKILL redis-server while the actors collect round 2, restart it 3 s later on the same
+    port and directory (AOF, appendfsync always): the run rides it out and loses nothing."""
+    armed = threading.Event()
+    events: list[str] = []
+
+    def outage() -> None:
+        if not armed.wait(180):
+            return
+        time.sleep(0.05)
+        server.kill()
+        events.append("killed")
+        time.sleep(3.0)
+        server.restart()
+        events.append("restarted")
+
+    t = threading.Thread(target=outage, daemon=True)
+    t.start()
+    caplog.set_level("WARNING")
+    res = Run(tiny(redis=server.url), tmp_path, arm_on("round 2/2: collect", armed)).execute()
+    t.join(30)
+    assert events == ["killed", "restarted"]
+    client = server.client()
+    store = TrajectoryStore(client, RUN_ID)
+    check_store_consistent(store)
+    _versions_once(WeightsTable(store), 2)
+    _same_as_baseline(res, store, baseline)
+    # The retries were bounded and logged: by the actors' clients (in their Ray worker logs) or
+    # by the driver's own client and the coordinator.
+    logs = "\n".join(p.read_text(errors="replace") for p in Path(ray_cluster).rglob("worker-*.err"))
+    logs += "\n".join(r.getMessage() for r in caplog.records)
+    assert "redis connection failed" in logs or "waiting for Redis" in logs
+    assert res["store_durability"] == {"appendonly": "yes", "appendfsync": "always"}
+    client.close()
+
+
+def test_store_full_stops_cleanly_and_evicts_nothing(ray_cluster, tmp_path) -> None:
+    with EmbeddedRedis(tcp=True) as s:
+        c = s.client()
+        # Room for round 1 (about 10 trajectories of 5 KB plus the weights) but not for round 2.
+        used = int(c.info("memory")["used_memory"])
+        c.config_set("maxmemory", used + 400_000)
+        with pytest.raises(ForgetfulError) as ei:
+            Run(tiny(redis=s.url, samples_per_round=2000, rounds=6, actors=1, envs_per_actor=4), tmp_path).execute()
+        msg = str(ei.value)
+        assert "\n" not in msg and "maxmemory" in msg and "full" in msg, msg
+        assert c.info("stats")["evicted_keys"] == 0
+        store = TrajectoryStore(c, RUN_ID)
+        by_round = check_store_consistent(store)
+        state = json.loads((tmp_path / "state.json").read_text())
+        done = state["completed_rounds"]
+        assert done and len(done) < 6
+        # Every completed round's boundary is recorded, and the store agrees with the last one.
+        last = sorted(state["rounds"], key=lambda e: e["round"])[-1]
+        after = {k: v for k, v in last["store_by_origin_round"].items()}
+        assert sum(by_round.get(int(k), 0) for k in after) <= sum(after.values())
+        assert max(e.round for e in store.round_reports()) == done[-1]
+        c.close()
+
+
+def _tree(pid: int) -> list[psutil.Process]:
+    try:
+        p = psutil.Process(pid)
+        return [p, *p.children(recursive=True)]
+    except psutil.Error:
+        return []
+
+
+def _kill_session(sid: int | None, marker: str) -> None:
+    """SIGKILL what the test started: processes of the session ``sid`` (the CLI's, started with
+    start_new_session) and those whose command line names ``marker`` (its private Ray folder)."""
+    for p in psutil.process_iter(["pid", "cmdline"]):
+        try:
+            if (sid is not None and os.getsid(p.pid) == sid) or marker in " ".join(p.info["cmdline"] or []):
+                p.kill()
+        except (psutil.Error, ProcessLookupError, PermissionError):
+            pass
+
+
+def test_driver_killed_then_resume_matches_uninterrupted(baseline, server, tmp_path) -> None:
+    """SIGKILL `forgetful run` (driver, local cluster and all) once round 1 is complete;
+    `forgetful run --resume DIR --redis URL` finishes the run with the uninterrupted run's figures."""
+    out = tmp_path / "run"
+    ray_tmp = Path("/tmp") / f"fgray-{os.getpid()}-{time.monotonic_ns() % 10**6}"  # short: socket paths
+    env = {**os.environ, "RAY_TMPDIR": str(ray_tmp), "OMP_NUM_THREADS": "1"}
+    env.pop("RAY_ADDRESS", None)
+    cfg = tiny(redis=server.url)
+    cmd = [sys.executable, "-m", "forgetful.cli", "run", "--out", str(out), "--redis", server.url, "--quiet",
+           *tiny_cli_args(cfg)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 240
+        state = out / "state.json"
+        dashboards, listening = set(), set()
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                if 1 in json.loads(state.read_text()).get("completed_rounds", []):
+                    break
+            except (OSError, ValueError):
+                pass
+            for p in _tree(proc.pid):
+                try:
+                    # The web dashboard is dashboard/dashboard.py (dashboard/agent.py is the node agent).
+                    cmdline = " ".join(p.cmdline())
+                    if "dashboard/dashboard.py" in cmdline:
+                        dashboards.add("--host=127.0.0.1" in cmdline)
+                    listening |= {c.laddr for c in p.net_connections("tcp") if c.status == psutil.CONN_LISTEN
+                                  and c.laddr.port == 8265}
+                except psutil.Error:
+                    pass
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.communicate()[1].decode()[-3000:]
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        _kill_session(proc.pid, str(ray_tmp))
+    # The driver's local cluster runs Ray's dashboard process only bound to 127.0.0.1 and with
+    # no web UI (include_dashboard=False: nothing listens on 8265).
+    assert dashboards <= {True} and listening == set(), (dashboards, listening)
+    first = json.loads(state.read_text())
+    assert first["completed_rounds"] == [1] and not (out / "result.json").exists()
+
+    try:
+        p = subprocess.run([sys.executable, "-m", "forgetful.cli", "run", "--resume", str(out), "--redis", server.url,
+                            "--quiet"], env=env, capture_output=True, text=True, timeout=300, start_new_session=True)
+    finally:
+        _kill_session(None, str(ray_tmp))
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads((out / "result.json").read_text())
+    assert [r["round"] for r in res["rounds"]] == [1, 2]
+    client = server.client()
+    store = TrajectoryStore(client, RUN_ID)
+    check_store_consistent(store)
+    _versions_once(WeightsTable(store), 2)
+    _same_as_baseline(res, store, baseline)
+    client.close()
+
+
+def test_sigterm_stops_cleanly(server, tmp_path) -> None:
+    """SIGTERM (docker stop, a scheduler) once the run has started: one line naming the resume
+    command, exit 130, no traceback, and the driver's local Ray cluster shut down with it."""
+    out = tmp_path / "run"
+    ray_tmp = Path("/tmp") / f"fgray-t{os.getpid()}"
+    env = {**os.environ, "RAY_TMPDIR": str(ray_tmp), "OMP_NUM_THREADS": "1"}
+    env.pop("RAY_ADDRESS", None)
+    cfg = tiny(redis=server.url, run_id="sigterm")
+    proc = subprocess.Popen([sys.executable, "-m", "forgetful.cli", "run", "--out", str(out), "--redis", server.url,
+                             *tiny_cli_args(cfg)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and proc.poll() is None and not (out / "state.json").exists():
+            time.sleep(0.05)
+        time.sleep(0.5)
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+        time.sleep(1.0)
+        leftovers = [p.pid for p in psutil.process_iter(["cmdline"])
+                     if str(ray_tmp) in " ".join(p.info["cmdline"] or [])]
+    finally:
+        _kill_session(proc.pid, str(ray_tmp))
+    assert proc.returncode == 130, err[-2000:]
+    assert "Traceback" not in err and "forgetful run --resume" in err, err[-2000:]
+    assert leftovers == [], "the local Ray cluster outlived a SIGTERM of its driver"

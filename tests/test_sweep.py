@@ -1,0 +1,168 @@
+"""``forgetful sweep``: config validation, parallel execution, interruption and resume.
+
+Real everything: the sweep's embedded Redis (AOF in the sweep folder), a local Ray cluster in a
+private temp dir, one child process per run, the shipped pendulum policy.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+from forgetful.errors import ForgetfulError
+from forgetful.experiments.sweep import SweepConfigError, load_sweep, parse_sweep
+from forgetful.policy import shipped_policy_dir
+
+
+def _policy() -> tuple[str, str, Path]:
+    for env, feats in (("pendulum", "g,l"), ("pendulum", "g")):
+        try:
+            return env, feats, shipped_policy_dir(env, feats)
+        except ForgetfulError:
+            continue
+    pytest.skip("no shipped pendulum policy")
+
+
+def _tiny_yaml(path: Path, rounds: int = 2, grid: str | None = None) -> Path:
+    env, feats, pol = _policy()
+    grid = grid or "  estimator: mlp-narrow\n  alpha: [0.5, 0.8, 1.0]\n  seed: 0\n"
+    path.write_text(f"""name: tiny
+settings:
+  env: {env}
+  features: "{feats}"
+  policy: {pol}
+  rounds: {rounds}
+  samples_per_round: 1000
+  eval_contexts_per_set: 2
+  max_epochs: 1
+  envs_per_actor: 4
+grid:
+{grid}""")
+    return path
+
+
+@pytest.fixture()
+def ray_tmp():
+    # Ray's socket paths must stay short (pytest's tmp_path is too deep); removed afterwards.
+    d = tempfile.mkdtemp(prefix="fgt-", dir="/tmp")
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+def _sweep(cfg: Path, out: Path, ray_tmp: str, *extra: str, **kw) -> subprocess.Popen:
+    env = {**os.environ, "RAY_TMPDIR": ray_tmp, "COLUMNS": "120"}
+    env.pop("RAY_ADDRESS", None)
+    env.pop("FORGETFUL_REDIS_URL", None)
+    return subprocess.Popen([sys.executable, "-m", "forgetful.cli", "sweep", str(cfg), "--out", str(out),
+                             "--no-report", *extra], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, **kw)
+
+
+def _children_alive(out: Path) -> list[int]:
+    alive = []
+    for c in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            cmd = c.read_bytes()
+        except OSError:
+            continue
+        if b"experiments.sweep" in cmd and str(out).encode() in cmd:
+            alive.append(int(c.parent.name))
+    return alive
+
+
+def _results(out: Path) -> dict[str, float]:
+    return {p.parent.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*/result.json")}
+
+
+def test_parse_expands_blocks_and_defaults(tmp_path) -> None:
+    env, feats, pol = _policy()
+    spec = parse_sweep({"settings": {"env": env, "features": feats, "rounds": 2},
+                        "grid": [{"estimator": ["lstm", "gru"], "alpha": [0.5, 0.9], "seed": [0, 1]},
+                                 {"estimator": "lstm", "deletion": ["stale", "uniform"], "alpha": 0.9},
+                                 {"estimator": "lstm", "alpha": 0.5, "seed": 0}]})  # duplicate of block 1
+    assert len(spec.runs) == 2 * 2 * 2 + 2
+    assert len({c.run_id for c in spec.runs}) == len(spec.runs)
+    assert all(c.actors == 1 and c.rounds == 2 for c in spec.runs)  # sweep default, settings applied
+    assert {c.deletion for c in spec.runs} == {"random", "stale", "uniform"}
+
+
+@pytest.mark.parametrize("body, needle", [
+    ("grid:\n  alpha: [0.5]\n  colour: [red]\n", "'colour'"),
+    ("grid:\n  alpha: [0.5, 2]\n", "alpha=2"),
+    ("grid:\n  alpha: [0.5\n  seed: 1\n", "invalid YAML at line"),
+    ("grid:\n  env: [nosuchenv]\n", "nosuchenv"),
+    ("sweep: 1\ngrid:\n  alpha: 0.5\n", "'sweep'"),
+    ("grid:\n  estimator: [transformer]\n", "transformer"),
+])
+def test_malformed_config_is_refused_with_one_line_and_exit_2(tmp_path, body, needle) -> None:
+    env, feats, pol = _policy()
+    cfg = tmp_path / "bad.yaml"
+    if "settings:" not in body and "invalid" not in needle:
+        body = f"settings:\n  env: {env}\n  features: '{feats}'\n" + body
+    cfg.write_text(body)
+    with pytest.raises(SweepConfigError) as e:
+        load_sweep(cfg)
+    assert needle in str(e.value) and "\n" not in str(e.value)
+    p = subprocess.run([sys.executable, "-m", "forgetful.cli", "sweep", str(cfg), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], p.stderr
+    assert "Traceback" not in p.stderr
+    assert not (tmp_path / "o" / "runs").exists()
+
+
+def test_sweep_runs_in_parallel_survives_sigterm_and_resumes(tmp_path, ray_tmp) -> None:
+    cfg = _tiny_yaml(tmp_path / "tiny.yaml")
+    out = tmp_path / "sweep"
+    # 1) interrupt: SIGTERM as soon as the first run has finished.
+    p = _sweep(cfg, out, ray_tmp, "--parallel", "2", "--keep-data")
+    deadline = time.time() + 150
+    while time.time() < deadline and p.poll() is None and not _results(out):
+        time.sleep(0.3)
+    assert p.poll() is None, p.communicate()[0]
+    p.send_signal(signal.SIGTERM)
+    log1 = p.communicate(timeout=60)[0]
+    assert p.returncode == 130, log1
+    status = json.loads((out / "sweep.json").read_text())
+    states = {r["run_id"]: r["state"] for r in status["runs"]}
+    assert status["interrupted"] and "done" in states.values(), status
+    started = sorted(r["started"] for r in status["runs"] if r["started"])
+    assert len(started) >= 2  # two runs were under way at the same time: parallel
+    first = _results(out)
+    assert 1 <= len(first) < 3
+    assert not _children_alive(out)  # the runs died with the sweep
+
+    # 2) run again: finished runs are skipped (files untouched), the others complete.
+    p = _sweep(cfg, out, ray_tmp, "--parallel", "2", "--keep-data")
+    log2 = p.communicate(timeout=300)[0]
+    assert p.returncode == 0, log2
+    after = _results(out)
+    assert len(after) == 3
+    assert all(after[k] == v for k, v in first.items())  # not rerun
+    assert f"{len(first)} already finished" in log2.replace("\n", " ")
+
+    # 3) a run whose result is lost but whose rounds are all in state.json and in the sweep's Redis
+    # (reloaded from its AOF in DIR/redis) resumes after its last round: only evaluation is redone.
+    victim = sorted(after)[0]
+    res_before = json.loads((out / "runs" / victim / "result.json").read_text())
+    (out / "runs" / victim / "result.json").unlink()
+    p = _sweep(cfg, out, ray_tmp, "--parallel", "2")
+    log3 = p.communicate(timeout=300)[0]
+    assert p.returncode == 0, log3
+    again = _results(out)
+    assert all(again[k] == v for k, v in after.items() if k != victim)
+    runlog = (out / "runs" / victim / "run.log").read_text()
+    assert "resuming after round 2" in runlog, runlog[-2000:]
+    res_after = json.loads((out / "runs" / victim / "result.json").read_text())
+    assert res_after["rounds"] == res_before["rounds"]
+    assert res_after["robustness_gap"]["mean"] == pytest.approx(res_before["robustness_gap"]["mean"])

@@ -207,8 +207,9 @@ def _kill_session(sid: int | None, marker: str) -> None:
 
 
 def test_driver_killed_then_resume_matches_uninterrupted(baseline, server, tmp_path) -> None:
-    """SIGKILL `forgetful run` (driver, local cluster and all) once round 1 is complete;
-    `forgetful run --resume DIR --redis URL` finishes the run with the uninterrupted run's figures."""
+    """SIGKILL `forgetful run` (driver, local cluster and all) once round 1 is complete; a first
+    `forgetful run --resume DIR --redis URL` is stopped by SIGTERM, a second finishes the run with
+    the uninterrupted run's figures."""
     out = tmp_path / "run"
     ray_tmp = Path("/tmp") / f"fgray-{os.getpid()}-{time.monotonic_ns() % 10**6}"  # short: socket paths
     env = {**os.environ, "RAY_TMPDIR": str(ray_tmp), "OMP_NUM_THREADS": "1"}
@@ -249,9 +250,30 @@ def test_driver_killed_then_resume_matches_uninterrupted(baseline, server, tmp_p
     first = json.loads(state.read_text())
     assert first["completed_rounds"] == [1] and not (out / "result.json").exists()
 
+    resume = [sys.executable, "-m", "forgetful.cli", "run", "--resume", str(out), "--redis", server.url, "--quiet"]
+    # First resume: stopped by SIGTERM (docker stop, a scheduler) once it has started round 2 -
+    # one line naming the resume command, exit 130, no traceback, its local cluster gone with it.
+    mtime = state.stat().st_mtime_ns
+    proc = subprocess.Popen(resume, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     try:
-        p = subprocess.run([sys.executable, "-m", "forgetful.cli", "run", "--resume", str(out), "--redis", server.url,
-                            "--quiet"], env=env, capture_output=True, text=True, timeout=300, start_new_session=True)
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None and state.stat().st_mtime_ns == mtime:
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+        time.sleep(1.0)
+        leftovers = [q.pid for q in psutil.process_iter(["cmdline"]) if str(ray_tmp) in " ".join(q.info["cmdline"] or [])]
+    finally:
+        _kill_session(proc.pid, str(ray_tmp))
+    assert proc.returncode == 130, err[-2000:]
+    assert "Traceback" not in err and "forgetful run --resume" in err, err[-2000:]
+    assert leftovers == [], "the local Ray cluster outlived a SIGTERM of its driver"
+    assert json.loads(state.read_text())["completed_rounds"] == [1]
+    # Second resume: runs to the end.
+    try:
+        p = subprocess.run(resume, env=env, capture_output=True, text=True, timeout=300, start_new_session=True)
     finally:
         _kill_session(None, str(ray_tmp))
     assert p.returncode == 0, p.stderr[-3000:]
@@ -263,32 +285,3 @@ def test_driver_killed_then_resume_matches_uninterrupted(baseline, server, tmp_p
     _versions_once(WeightsTable(store), 2)
     _same_as_baseline(res, store, baseline)
     client.close()
-
-
-def test_sigterm_stops_cleanly(server, tmp_path) -> None:
-    """SIGTERM (docker stop, a scheduler) once the run has started: one line naming the resume
-    command, exit 130, no traceback, and the driver's local Ray cluster shut down with it."""
-    out = tmp_path / "run"
-    ray_tmp = Path("/tmp") / f"fgray-t{os.getpid()}"
-    env = {**os.environ, "RAY_TMPDIR": str(ray_tmp), "OMP_NUM_THREADS": "1"}
-    env.pop("RAY_ADDRESS", None)
-    cfg = tiny(redis=server.url, run_id="sigterm")
-    proc = subprocess.Popen([sys.executable, "-m", "forgetful.cli", "run", "--out", str(out), "--redis", server.url,
-                             *tiny_cli_args(cfg)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
-    try:
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline and proc.poll() is None and not (out / "state.json").exists():
-            time.sleep(0.05)
-        time.sleep(0.5)
-        assert proc.poll() is None, proc.communicate()[1][-2000:]
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=120)
-        time.sleep(1.0)
-        leftovers = [p.pid for p in psutil.process_iter(["cmdline"])
-                     if str(ray_tmp) in " ".join(p.info["cmdline"] or [])]
-    finally:
-        _kill_session(proc.pid, str(ray_tmp))
-    assert proc.returncode == 130, err[-2000:]
-    assert "Traceback" not in err and "forgetful run --resume" in err, err[-2000:]
-    assert leftovers == [], "the local Ray cluster outlived a SIGTERM of its driver"

@@ -252,13 +252,18 @@ def test_compose_publishes_no_redis_port_and_binds_dashboards_to_localhost() -> 
 
 def test_compose_takes_secrets_from_the_environment() -> None:
     services = _compose()["services"]
-    secretish = ("PASSWORD", "TOKEN", "SECRET", "AUTH")
+    import re
+
+    secret_key = re.compile(r"(PASSWORD|TOKEN|SECRET|_KEY|_AUTH)$")
     for n, s in services.items():
         env = s.get("environment") or {}
         items = env.items() if isinstance(env, dict) else (e.split("=", 1) if "=" in e else (e, "") for e in env)
         for k, v in items:
-            if any(w in k.upper() for w in secretish) and v not in (None, "", "0", "1", "token"):
-                assert "${" in str(v), f"{n}: {k} has a literal value"
+            v = "" if v is None else str(v)
+            if secret_key.search(k.upper()) and v:
+                assert "${" in v, f"{n}: {k} has a literal value"
+            if "://" in v and "@" in v:  # credentials inside a URL
+                assert "${" in v.split("@")[0], f"{n}: {k} has literal credentials"
     text = (ROOT / "docker-compose.yml").read_text()
     for pw in ("changeme", "password123", "admin:admin"):
         assert pw not in text

@@ -320,13 +320,13 @@ def train_brax(cfg, env: str, feats: tuple[str, ...], algo: str, steps: int, tra
     _, _, brax_envs, _ = _imports()
     from brax.training.agents.ppo import train as ppo
 
-    from ..envs.brax_env import DEFAULT_BACKEND
-    from .train import _base_manifest, _progress
-    from .algos import space_to_json
-
     import gymnasium as gym
     from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
     from safetensors.numpy import save_file
+
+    from ..envs.brax_env import DEFAULT_BACKEND
+    from .algos import space_to_json
+    from .train import _base_manifest, _progress
 
     spec = get_spec(env)
     hp = brax_hyperparameters(env, steps, dict(cfg.overrides))
@@ -353,7 +353,7 @@ def train_brax(cfg, env: str, feats: tuple[str, ...], algo: str, steps: int, tra
     def progress_fn(step, metrics):
         bar.update(max(0, int(step) - bar.n))
         r = float(metrics.get("eval/episode_reward", np.nan))
-        history.append((int(step), round(r, 3)))
+        history.append((int(step), round(r, 3) if np.isfinite(r) else None))  # None: no eval ran
         if np.isfinite(r) and r > best["reward"] and "params" in pending:
             best.update(reward=r, params=pending["params"], step=pending["step"])
         bar.set_postfix(eval=f"{r:.1f}")

@@ -265,6 +265,23 @@ class RolloutWorker:
                              trajectories=len(ids), steps=steps_total, new_trajectories=new,
                              seconds=time.perf_counter() - t0, ids=ids)
 
+    def evaluate_estimator(self, version: int, contexts: np.ndarray, seed_ids: np.ndarray, episodes: int,
+                           seed: int, max_steps: int | None = None) -> np.ndarray:
+        """J_pi (mean deterministic return) per context row with the estimator of ``version``.
+
+        ``seed_ids`` are the rows' context indices within their evaluation sets, so that a share of
+        a set evaluated here starts from the same initial states as J* did.
+        """
+        from ..evaluate import evaluate_returns
+
+        self.pull_weights(at_least=version)
+        if self.version != version:
+            raise WeightsError(f"evaluation asked for weights version {version}, the latest is {self.version}")
+        layout = self.ident.layout
+        return evaluate_returns(self.policy, np.asarray(contexts, np.float64),
+                                lambda c: EstimatorProvider(self.model, layout, len(c)), episodes, seed,
+                                max_steps=max_steps, seed_ids=np.asarray(seed_ids, np.int64))
+
     def _step(self, active_idx: np.ndarray, actions: np.ndarray, obs: np.ndarray):
         """Step the copies in ``active_idx``; idle copies (no budget left) are not stepped.
 

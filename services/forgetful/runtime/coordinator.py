@@ -322,7 +322,9 @@ class Run:
             self.progress("evaluate")
             t3 = time.perf_counter()
             with metrics.phase("evaluate"):
-                evaluation = guard.call(cfg.rounds, "evaluate", lambda: evaluate_run(policy, cfg, table, ident))
+                evaluation = guard.call(cfg.rounds, "evaluate", lambda: evaluate_run(
+                    policy, cfg, table, ident,
+                    remote_j_pi(ray, self.workers, cfg.rounds, cfg, policy.j_star_data().get("max_steps"))))
             te = time.perf_counter() - t3
             metrics.robustness_gap(evaluation["robustness_gap"]["mean"],
                                    evaluation["baseline"]["robustness_gap"]["mean"])
@@ -390,8 +392,15 @@ class Run:
         A round whose boundary is already recorded (a resumed run) has had its deletion applied
         and is not compared.
         """
-        if any(e.round == r for e in store.round_reports()):
+        ended = [e.round for e in store.round_reports()]
+        if r in ended:
             return reports
+        if r > 1 and max(ended, default=0) < r - 1:
+            # Redis lost round r-1's boundary while this round collected (fsync window).
+            raise ForgetfulError(
+                f"round {r}: the store no longer records round {r - 1}'s deletion (Redis lost acknowledged "
+                f"writes: a crash with appendfsync other than 'always'?); rerun into a new --out, or use "
+                f"--appendfsync always")
         for attempt in range(1, COLLECT_ATTEMPTS + 1):
             want = len({i for x in reports for i in x.ids})
             have = int(store.count_by_round().get(r, 0))
@@ -647,12 +656,26 @@ def _actor_pid(_self) -> int:
     return os.getpid()
 
 
-def evaluate_run(policy, cfg: RunConfig, table, ident) -> dict:
+def remote_j_pi(ray, workers, version: int, cfg: RunConfig, max_steps):
+    """A ``j_pi_fn`` for :func:`evaluate_run` that splits the rows over the rollout actors."""
+
+    def j_pi(rows: np.ndarray, seed_ids: np.ndarray) -> np.ndarray:
+        parts = np.array_split(np.arange(len(rows)), len(workers))
+        futs = [w.evaluate_estimator.remote(version, rows[p], seed_ids[p], cfg.eval_episodes, cfg.eval_seed,
+                                            max_steps) for w, p in zip(workers, parts) if len(p)]
+        return np.concatenate(ray.get(futs))
+
+    return j_pi
+
+
+def evaluate_run(policy, cfg: RunConfig, table, ident, j_pi_fn=None) -> dict:
     """J_pi with the final estimator, J* and the default-context baseline on the evaluation sets.
 
     With ``eval_contexts_per_set`` smaller than the artifact's sets, the first contexts of every
     set are used (their episode seeds do not depend on the set size, so the artifact's J* for them
     stays valid). J* is recomputed only when the episodes or seed differ from the artifact's.
+    ``j_pi_fn(rows, seed_ids)`` computes J_pi for the rows of all sets at once (the run passes
+    :func:`remote_j_pi`, which shares them among the actors); by default it runs here.
     """
     from ..estimator.models import build
     from ..estimator.online import EstimatorProvider
@@ -667,6 +690,12 @@ def evaluate_run(policy, cfg: RunConfig, table, ident) -> dict:
     m = min([len(s) for s in sets] + ([cfg.eval_contexts_per_set] if cfg.eval_contexts_per_set else []))
     same = int(data["episodes"]) == cfg.eval_episodes and int(data["seed"]) == cfg.eval_seed
     max_steps = data.get("max_steps")
+    if j_pi_fn is None:
+        def j_pi_fn(rows, seed_ids):
+            return evaluate_returns(policy, rows, lambda c: EstimatorProvider(model, ident.layout, len(c)),
+                                    cfg.eval_episodes, cfg.eval_seed, max_steps=max_steps, seed_ids=seed_ids)
+    all_rows = np.concatenate([s.values[:m] for s in sets])
+    all_pi = j_pi_fn(all_rows, np.tile(np.arange(m), len(sets))).reshape(len(sets), m)
     js, jp, jd, ctxs = [], [], [], []
     for si, s in enumerate(sets):
         raw = s.values[:m]
@@ -677,8 +706,7 @@ def evaluate_run(policy, cfg: RunConfig, table, ident) -> dict:
         else:
             j_star = true_returns(policy, raw, cfg.eval_episodes, cfg.eval_seed, max_steps=max_steps)
             j_def = default_baseline(policy, raw, cfg.eval_episodes, cfg.eval_seed, max_steps=max_steps)
-        j_pi = evaluate_returns(policy, raw, lambda c: EstimatorProvider(model, ident.layout, len(c)),
-                                cfg.eval_episodes, cfg.eval_seed, max_steps=max_steps)
+        j_pi = all_pi[si]
         js.append(j_star), jp.append(j_pi), jd.append(j_def), ctxs.append(raw)
     JS, JP, JD = np.stack(js), np.stack(jp), np.stack(jd)
     feats = tuple(policy.features)

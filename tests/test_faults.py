@@ -206,7 +206,7 @@ def _kill_session(sid: int | None, marker: str) -> None:
             pass
 
 
-def test_driver_killed_then_resume_matches_uninterrupted(baseline, server, tmp_path) -> None:
+def test_driver_killed_then_resume_matches_uninterrupted(ray_cluster, baseline, server, tmp_path) -> None:
     """SIGKILL `forgetful run` (driver, local cluster and all) once round 1 is complete; a first
     `forgetful run --resume DIR --redis URL` is stopped by SIGTERM, a second finishes the run with
     the uninterrupted run's figures."""
@@ -271,9 +271,10 @@ def test_driver_killed_then_resume_matches_uninterrupted(baseline, server, tmp_p
     assert "Traceback" not in err and "forgetful run --resume" in err, err[-2000:]
     assert leftovers == [], "the local Ray cluster outlived a SIGTERM of its driver"
     assert json.loads(state.read_text())["completed_rounds"] == [1]
-    # Second resume: runs to the end.
+    # Second resume: runs to the end (joining this module's cluster, which saves a Ray start-up).
     try:
-        p = subprocess.run(resume, env=env, capture_output=True, text=True, timeout=300, start_new_session=True)
+        p = subprocess.run([*resume, "--ray-address", ray.get_runtime_context().gcs_address], env=env,
+                           capture_output=True, text=True, timeout=300, start_new_session=True)
     finally:
         _kill_session(None, str(ray_tmp))
     assert p.returncode == 0, p.stderr[-3000:]

@@ -147,7 +147,7 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
     torch.set_num_threads(1)
     out: dict = {"arch": arch, "per_env": {}}
     work = Path(tempfile.mkdtemp(prefix="fg-bench-"))
-    num_envs = 16
+    num_envs = 32
     with EmbeddedRedis(tcp=True) as server:
         owns = not ray.is_initialized()
         if owns:

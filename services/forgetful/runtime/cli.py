@@ -23,7 +23,7 @@ def run_cmd(
     seed: int = typer.Option(0, help="Run seed."),
     policy: str = typer.Option("", help="Universal policy folder (default: the shipped one)."),
     actors: int = typer.Option(2, help="Rollout actors."),
-    envs_per_actor: int = typer.Option(16, help="Environment copies per actor, stepped as one batch."),
+    envs_per_actor: int = typer.Option(32, help="Environment copies per actor, stepped as one batch."),
     history: int = typer.Option(4, help="k: past state-action pairs the estimator reads."),
     eval_episodes: int = typer.Option(10, help="Deterministic episodes per evaluation context."),
     eval_contexts: int = typer.Option(0, help="Evaluation contexts per set (0 = all)."),

@@ -50,7 +50,7 @@ class RunConfig:
     seed: int = 0
     policy: str = ""
     actors: int = 2
-    envs_per_actor: int = 16
+    envs_per_actor: int = 32
     history: int = 4
     eval_episodes: int = 10
     eval_contexts_per_set: int = 0

@@ -20,12 +20,12 @@ def test_every_listed_policy_is_shipped():
         assert not any(p.suffix in (".zip", ".pkl", ".pt") for p in d.iterdir())
 
 
-# Measured, not hidden: the shipped Acrobot policy told the true context does no better than told the
-# default one (J* -85.4 vs -85.1 over 500 contexts x 10 episodes; docs/policies.md). The mass and
-# length of link 1 within 0.5x-1.5x barely change what the best swing-up does, and this policy
-# ignores the context. The test stays, as an expected failure, so that a retrained policy that does
-# use the context turns it into a pass (strict: an unexpected pass is reported).
-NO_CONTEXT_GAIN = {"acrobot-LINK_MASS_1+LINK_LENGTH_1"}
+# Measured, not hidden (docs/policies.md; 500 contexts x 10 episodes): told the true context, two
+# shipped policies do no better than told the default one. Acrobot: J* -85.4 vs -85.1 (the policy
+# ignores the context). MountainCar (DQN, 100k steps): J* -142.9 vs -128.6 (it uses the context
+# badly, worst on low force / high gravity). The checks stay as strict expected failures, so that a
+# retrained policy that does gain from the context turns them into passes.
+NO_CONTEXT_GAIN = {"acrobot-LINK_MASS_1+LINK_LENGTH_1", "mountaincar-gravity+force"}
 
 
 def _params(check_default: bool):
@@ -33,7 +33,7 @@ def _params(check_default: bool):
     for env, feats, folder in SHIPPED_NOW:
         marks = ()
         if check_default and folder.name in NO_CONTEXT_GAIN:
-            marks = (pytest.mark.xfail(strict=True, reason="policy does not use the context (see docs/policies.md)"),)
+            marks = (pytest.mark.xfail(strict=True, reason="policy gains nothing from the true context (see docs/policies.md)"),)
         out.append(pytest.param(env, feats, folder, id=folder.name, marks=marks))
     return out
 

@@ -48,8 +48,10 @@ def test_report_cli_writes_every_table_and_plot(tmp_path) -> None:
     # the paper's sizes (input 23, output 2)
     for n in ("47,426", "8,322", "7,362", "5,538", "46,976", "8,128", "7,616", "5,760"):
         assert n in md, n
-    # estimators never run appear as missing cells, not a crash
-    assert "| mlp-wide |" not in md.split("## Effect of deletion")[0] or "—" in md
+    # the survival plot's source: learner-view compositions consistent with random deletion at 0.5
+    e = next(e for e in load_results(DATA) if e.deletion == "random" and e.alpha == 0.5)
+    r1, r2 = e.rounds[0], e.rounds[1]
+    assert r2["store_by_origin_round"]["1"] == r1["collected_trajectories"] - r1["deleted_trajectories"]
 
 
 def test_missing_cells_show_a_dash(tmp_path) -> None:

@@ -229,8 +229,14 @@ class Run:
             # (max_task_retries); both are safe because collection is deterministic per (seed,
             # round, actor) with idempotent writes, and the learner re-trains from the last
             # published version. Past those budgets the coordinator replaces the actor itself.
-            RemoteWorker = ray.remote(num_cpus=1, max_restarts=3, max_task_retries=3)(RolloutWorker)
-            RemoteLearner = ray.remote(num_cpus=1, max_restarts=3, max_task_retries=3)(Learner)
+            # One CPU per actor and for the learner where the cluster has them; on a smaller cluster
+            # an equal share each, so that every actor can be placed (a whole-CPU request beyond
+            # the cluster's size would leave the learner pending forever).
+            cpus = float(ray.cluster_resources().get("CPU", 1.0))
+            per_actor = min(1.0, cpus / (cfg.actors + 1))
+            self.state["cpus_per_actor"] = per_actor
+            RemoteWorker = ray.remote(num_cpus=per_actor, max_restarts=3, max_task_retries=3)(RolloutWorker)
+            RemoteLearner = ray.remote(num_cpus=per_actor, max_restarts=3, max_task_retries=3)(Learner)
 
             def new_worker(a: int):
                 return RemoteWorker.remote(

@@ -6,10 +6,12 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 
 
 def test_bench_all_quick_reports_positive_figures(tmp_path) -> None:
-    env = {**os.environ, "RAY_TMPDIR": str(tmp_path)}
+    # Ray's socket paths must stay under 107 bytes: a short private temp dir, not tmp_path
+    env = {**os.environ, "RAY_TMPDIR": tempfile.mkdtemp(prefix="fgr-", dir="/tmp")}
     p = subprocess.run([sys.executable, "-m", "forgetful.cli", "bench", "all", "--quick", "--json"],
                        capture_output=True, text=True, timeout=1500, env=env)
     assert p.returncode == 0, p.stderr[-3000:]

@@ -5,12 +5,19 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
 
-import pytest
-
 from test_deploy import _free_port, _tool, deploy_prometheus_config, prometheus_factory  # noqa: F401
+
+
+def _scrape(port: int) -> bytes | None:
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=2) as r:
+            return r.read()
+    except OSError:
+        return None
 
 
 def test_prometheus_scrapes_a_running_experiment(prometheus_factory, tmp_path):
@@ -19,29 +26,39 @@ def test_prometheus_scrapes_a_running_experiment(prometheus_factory, tmp_path):
     promtool = _tool("promtool")
     pdir = shipped_policy_dir("pendulum", "g")
     port = _free_port()
-    env = {**os.environ, "RAY_TMPDIR": str(tmp_path / "ray")}
-    (tmp_path / "ray").mkdir()
+    # Prometheus first, so that it is scraping when the run's endpoint appears (a tiny run is short).
+    prom = prometheus_factory(deploy_prometheus_config({"forgetful": [f"127.0.0.1:{port}"]}))
+    # Ray's socket paths must stay under 107 bytes: a short private temp dir, not tmp_path
+    env = {**os.environ, "RAY_TMPDIR": tempfile.mkdtemp(prefix="fgr-", dir="/tmp")}
+    log = open(tmp_path / "run.log", "w")
     run = subprocess.Popen(
-        [sys.executable, "-m", "forgetful.cli", "run", "--policy", str(pdir), "--rounds", "3",
+        [sys.executable, "-m", "forgetful.cli", "run", "--policy", str(pdir), "--rounds", "4",
          "--samples-per-round", "3000", "--actors", "1", "--envs-per-actor", "8", "--eval-contexts", "4",
-         "--max-epochs", "2", "--metrics-port", str(port), "--run-id", "prom-run", "--quiet",
+         "--max-epochs", "3", "--metrics-port", str(port), "--run-id", "prom-run", "--quiet",
          "--out", str(tmp_path / "out")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        stdout=log, stderr=subprocess.STDOUT, env=env)
     try:
-        prom = prometheus_factory(deploy_prometheus_config({"forgetful": [f"127.0.0.1:{port}"]}))
-        res = prom.wait_for('forgetful_round{run_id="prom-run"} >= 2', timeout=300)
-        assert res[0]["metric"]["env"] == "pendulum" and res[0]["metric"]["estimator"] == "mlp-narrow"
-        comp = prom.wait_for('forgetful_store_trajectories{run_id="prom-run"}', lambda r: len(r) >= 1, timeout=60)
-        assert {r["metric"]["origin_round"] for r in comp} >= {"1"}
-        # the live exposition passes promtool's linter
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as r:
-            text = r.read()
+        # the live exposition, once a round is under way, passes promtool's linter
+        text = None
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and run.poll() is None:
+            text = _scrape(port)
+            if text and b"\nforgetful_round{" in text and b"forgetful_store_trajectories{" in text:
+                break
+            time.sleep(0.3)
+        assert text, (tmp_path / "run.log").read_text()[-3000:]
         lint = subprocess.run([promtool, "check", "metrics"], input=text, capture_output=True, timeout=30)
         assert lint.returncode == 0, lint.stdout + lint.stderr
-        out, err = run.communicate(timeout=600)
-        assert run.returncode == 0, err[-3000:]
+        assert run.wait(timeout=600) == 0, (tmp_path / "run.log").read_text()[-3000:]
         assert (tmp_path / "out" / "result.json").exists()
+        # what Prometheus recorded while the run was up (range functions keep it after the target left)
+        res = prom.wait_for('max_over_time(forgetful_round{run_id="prom-run"}[10m]) >= 2', timeout=30)
+        assert res[0]["metric"]["env"] == "pendulum" and res[0]["metric"]["estimator"] == "mlp-narrow"
+        comp = prom.wait_for('max_over_time(forgetful_store_trajectories{run_id="prom-run"}[10m])',
+                             lambda r: len(r) >= 2, timeout=30)
+        assert {r["metric"]["origin_round"] for r in comp} >= {"1", "2"}
     finally:
         if run.poll() is None:
             run.kill()
             run.wait(timeout=30)
+        log.close()

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 MUJOCO_ENV = "halfcheetah"
+BENCH_FEATURES = {"pendulum": ("g",), "halfcheetah": ("mass_torso", "friction")}
 
 
 def _policy_dir(env: str, features: tuple[str, ...], work: Path) -> Path:
@@ -108,7 +109,7 @@ def _raw_worker(args) -> tuple[int, float, float]:
 
 def _naive_steps(pol, ident, env: str, steps: int) -> float:
     """One environment; the policy and the estimator called once per step (batch 1)."""
-    from ..envs import make, normalise  # noqa: F401
+    from ..envs import make
     from ..estimator.models import build
     from ..estimator.online import EstimatorProvider
 
@@ -141,7 +142,8 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
 
     import ray
 
-    from ..rollout.worker import RolloutWorker
+    from ..envs import get_spec
+    from ..rollout.worker import RolloutWorker, split_budget
     from ..store import EmbeddedRedis
 
     torch.set_num_threads(1)
@@ -155,11 +157,8 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                      _temp_dir=os.environ.get("RAY_TMPDIR") or None)
         try:
             for env in envs:
-                feats = ("g",) if env == "pendulum" else (("friction",) if env != "halfcheetah" else ("mass_torso", "friction"))
-                from ..envs import get_spec
-
                 try:
-                    feats = get_spec(env).resolve_features(feats)
+                    feats = get_spec(env).resolve_features(BENCH_FEATURES.get(env) or get_spec(env).feature_names)
                     pdir = _policy_dir(env, feats, work)
                 except Exception as exc:  # a policy for this env cannot be had: say so, not a number
                     out["per_env"][env] = {"error": str(exc)}
@@ -183,8 +182,6 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                 for k in (1, 2):
                     actors = [Remote.remote(c, server.url, train_ctx) for c in cfgs[:k]]
                     ray.get([a.ready.remote() for a in actors])
-                    from ..rollout.worker import split_budget
-
                     ray.get([a.collect.remote(2, 200) for a in actors])  # warm-up (imports, first batches)
                     t0 = time.perf_counter()
                     reps = ray.get([a.collect.remote(3 + k, s) for a, s in zip(actors, split_budget(budget, k))])

@@ -156,7 +156,6 @@ class Run:
 
     # -- main ------------------------------------------------------------------------------------
     def execute(self) -> dict:
-        from ..envs import normalise  # noqa: F401 - fail early on a broken install
         from ..metrics import RunMetrics
         from ..policy import UniversalPolicy
         from ..store import TrajectorySchema, TrajectoryStore, connect

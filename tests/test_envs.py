@@ -102,9 +102,10 @@ def test_bad_names_and_bounds_are_refused(bad, match) -> None:
         bad()
 
 
-def test_vector_env_steps_copies_with_their_own_contexts() -> None:
+@pytest.mark.parametrize("numpy_pendulum", [True, False])
+def test_vector_env_steps_copies_with_their_own_contexts(numpy_pendulum: bool) -> None:
     ctxs = [{"g": 5.0}, {"g": 15.0}, {"g": 5.0}]
-    venv = E.make_vec("pendulum", ctxs, seed=3)
+    venv = E.make_vec("pendulum", ctxs, seed=3, numpy_pendulum=numpy_pendulum)
     venv.reset(seed=[1, 2, 1])
     acts = np.full((3, 1), 0.5, dtype=np.float32)
     for _ in range(20):
@@ -116,7 +117,8 @@ def test_vector_env_steps_copies_with_their_own_contexts() -> None:
     assert np.allclose(obs2[0], obs[0])
     for _ in range(20):
         obs3, *_ = venv.step(acts)
-    assert venv.envs[1].context["g"] == 5.0
+    held = venv.envs[1].context if hasattr(venv, "envs") else venv.contexts[1]
+    assert held["g"] == 5.0
 
 
 def test_sampling_reproducible_and_within_bounds() -> None:

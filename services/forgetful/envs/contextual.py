@@ -81,8 +81,11 @@ def make_vec(name: str, contexts: Sequence[Mapping[str, float] | None], seed: in
     gymnasium environments become a ``SyncVectorEnv`` (autoreset disabled by default: the caller
     resets finished copies with ``options={"reset_mask": mask}`` and may give each a new context
     first with :func:`set_contexts`); Brax environments become one vmapped batch with a per-copy
-    system (:class:`~forgetful.envs.brax_env.BraxVectorEnv`).
+    system (:class:`~forgetful.envs.brax_env.BraxVectorEnv`). Pendulum becomes one NumPy batch
+    (:class:`~forgetful.envs.pendulum_np.PendulumVectorEnv`, gymnasium's dynamics bit for bit)
+    unless ``numpy_pendulum=False`` asks for gymnasium's own copies.
     """
+    numpy_pendulum = bool(kwargs.pop("numpy_pendulum", True))
     spec = get_spec(name)
     ctxs = [spec.full_context(c) for c in contexts]
     if not ctxs:
@@ -91,6 +94,10 @@ def make_vec(name: str, contexts: Sequence[Mapping[str, float] | None], seed: in
         from .brax_env import BraxVectorEnv
 
         venv: gym.vector.VectorEnv = BraxVectorEnv(spec, ctxs, **kwargs)
+    elif spec.name == "pendulum" and numpy_pendulum and not kwargs and autoreset_mode == gym.vector.AutoresetMode.DISABLED:
+        from .pendulum_np import PendulumVectorEnv
+
+        venv = PendulumVectorEnv(spec, ctxs)
     else:
         fns = [(lambda c=c: ContextualEnv(gym.make(spec.env_id, **{**spec.make_kwargs, **kwargs}),
                                           spec, c)) for c in ctxs]
@@ -105,7 +112,7 @@ def set_contexts(venv: gym.vector.VectorEnv, contexts: Sequence[Mapping[str, flo
                  indices: Sequence[int] | None = None) -> None:
     """Give copies ``indices`` (all by default) new contexts; each takes effect at its next reset."""
     if hasattr(venv, "set_contexts"):
-        venv.set_contexts(contexts, indices)  # Brax batch
+        venv.set_contexts(contexts, indices)  # Brax or NumPy batch
         return
     envs = venv.envs  # SyncVectorEnv
     idx = list(range(len(envs))) if indices is None else list(indices)
@@ -119,3 +126,22 @@ def context_array(spec: EnvSpec, features: Sequence[str], contexts: Sequence[Map
     """Contexts as an (N, F) float64 array in ``features`` order."""
     return np.array([[float(spec.full_context(c)[f]) for f in features] for c in contexts],
                     dtype=np.float64).reshape(len(contexts), len(features))
+
+
+def steps_one_by_one(venv: gym.vector.VectorEnv) -> bool:
+    """True for a ``SyncVectorEnv`` (copies stepped one by one, so idle copies can be skipped);
+    False for a batch stepped whole in one call (Brax, the NumPy Pendulum)."""
+    return hasattr(venv, "envs")
+
+
+def seeds_per_copy(venv: gym.vector.VectorEnv) -> bool:
+    """True when ``reset(seed=[...])`` takes one seed per copy (so an episode's start depends only
+    on its own seed); the Brax batch draws its copies' keys from one seed instead."""
+    return steps_one_by_one(venv) or bool(getattr(venv, "per_copy_seeds", False))
+
+
+def max_episode_steps(venv: gym.vector.VectorEnv) -> int:
+    """The episode length limit of the copies (their TimeLimit)."""
+    if steps_one_by_one(venv):
+        return int(venv.envs[0].spec.max_episode_steps or 1000)
+    return int(venv.max_episode_steps)

@@ -15,7 +15,7 @@ from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
-from ..envs import ContextSet, get_spec, make_vec, set_contexts
+from ..envs import ContextSet, get_spec, make_vec, seeds_per_copy, set_contexts, steps_one_by_one
 from ..errors import ForgetfulError
 from .providers import ContextProvider
 
@@ -124,7 +124,9 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
         venv = _BRAX_BATCHES.get(key) or _BRAX_BATCHES.setdefault(key, make_vec(policy.env, first))
     else:
         venv = make_vec(policy.env, first)
-    sync = hasattr(venv, "envs")
+    stepwise = steps_one_by_one(venv)  # SyncVectorEnv: step the active copies one by one
+    per_copy = seeds_per_copy(venv)  # reset seeds per slot (SyncVectorEnv, the NumPy Pendulum)
+    fixed_shape = spec.backend == "brax"  # a jitted policy: keep the batch shape fixed (no recompiles)
     try:
         for w0 in range(0, len(jobs), n):
             wave = jobs[w0:w0 + n]
@@ -134,7 +136,7 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
             set_contexts(venv, ctx_dicts(wave_raw))
             active = np.zeros(n, dtype=bool)
             active[:k] = True
-            if sync:
+            if per_copy:
                 seeds: list[int | None] = [episode_seed(seed, ids[m], e) for m, e in wave] + [None] * (n - k)
                 obs, _ = venv.reset(seed=seeds, options={"reset_mask": active.copy()})
             else:
@@ -149,27 +151,27 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
                 c = np.asarray(provider.estimate(obs[:k].copy()), dtype=np.float32)
                 if c.shape != (k, len(feats)):
                     raise ForgetfulError(f"the context provider returned shape {c.shape}; expected ({k}, {len(feats)})")
-                if sync:
-                    idx = np.flatnonzero(active)
-                else:  # a jitted policy: keep the batch shape fixed (no recompiles)
+                if fixed_shape:
                     idx = np.arange(n)
                     c = np.concatenate([c, np.repeat(c[:1], n - k, axis=0)])
+                else:
+                    idx = np.flatnonzero(active)
                 a_act = policy.act(obs[idx], c[idx], deterministic=True)
                 actions = np.zeros((n,) + a_act.shape[1:], dtype=a_act.dtype)
                 actions[idx] = a_act
                 provider.observe(actions[:k].copy())
                 t += 1
                 cut = max_steps is not None and t >= max_steps
-                if sync:
+                if stepwise:
                     for j, i in enumerate(idx):
                         o, r, term, trunc, _ = venv.envs[i].step(a_act[j])
                         obs[i] = o
                         ret[i] += r
                         if term or trunc or cut:
                             active[i] = False
-                else:
+                else:  # one call for the whole batch; finished slots keep their last observation
                     o, r, term, trunc, _ = venv.step(actions)
-                    obs = np.asarray(o, dtype=np.float32).copy()
+                    obs[active] = np.asarray(o, dtype=np.float32)[active]
                     ret[active] += np.asarray(r, dtype=np.float64)[active]
                     active &= ~(np.asarray(term, bool) | np.asarray(trunc, bool) | cut)
             np.add.at(totals, rows[:k], ret[:k])

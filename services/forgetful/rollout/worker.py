@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..envs import get_spec, make_vec, normalise, set_contexts
+from ..envs import get_spec, make_vec, max_episode_steps, normalise, set_contexts, steps_one_by_one
 from ..estimator.features import HistoryLayout
 from ..estimator.models import EstimatorSpec, build
 from ..estimator.online import EstimatorProvider
@@ -126,8 +126,7 @@ class RolloutWorker:
         self.train_contexts = np.asarray(train_contexts, dtype=np.float64).reshape(-1, len(self.features))
         default = {f.name: f.default for f in self.spec.features}
         self.venv = make_vec(cfg.env, [default] * cfg.num_envs)
-        self.max_len = int(self.venv.envs[0].spec.max_episode_steps or 1000) \
-            if hasattr(self.venv, "envs") else int(self.venv.max_episode_steps)
+        self.max_len = max_episode_steps(self.venv)
 
     def ready(self) -> int:
         """Returns once the worker is constructed (policy loaded, store connected)."""
@@ -286,10 +285,11 @@ class RolloutWorker:
         """Step the copies in ``active_idx``; idle copies (no budget left) are not stepped.
 
         gymnasium copies are stepped one by one (what ``SyncVectorEnv.step`` does inside, minus the
-        idle ones); a Brax batch is stepped whole (one vmapped call either way).
+        idle ones); a Brax or NumPy batch is stepped whole (one call either way: an idle copy's
+        results are ignored, and it is reset before it records again).
         """
         n = self.cfg.num_envs
-        if not hasattr(self.venv, "envs"):
+        if not steps_one_by_one(self.venv):
             o, r, te, tr, _ = self.venv.step(actions)
             return np.asarray(o, np.float32).reshape(n, -1), np.asarray(r), np.asarray(te, bool), np.asarray(tr, bool)
         nobs = obs.copy()

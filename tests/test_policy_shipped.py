@@ -20,12 +20,11 @@ def test_every_listed_policy_is_shipped():
         assert not any(p.suffix in (".zip", ".pkl", ".pt") for p in d.iterdir())
 
 
-# Measured, not hidden (docs/policies.md; 500 contexts x 10 episodes): told the true context, two
-# shipped policies do no better than told the default one. Acrobot: J* -85.4 vs -85.1 (the policy
-# ignores the context). MountainCar (DQN, 100k steps): J* -142.9 vs -128.6 (it uses the context
-# badly, worst on low force / high gravity). The checks stay as strict expected failures, so that a
-# retrained policy that does gain from the context turns them into passes.
-NO_CONTEXT_GAIN = {"acrobot-LINK_MASS_1+LINK_LENGTH_1", "mountaincar-gravity+force"}
+# Policies known to gain nothing from the true context get a strict expected failure here, so the
+# failure stays visible and a retrained policy that does gain turns it into a pass. None now: the
+# retrained Acrobot (1M PPO steps) and MountainCar (300k DQN steps) policies beat their baselines,
+# Acrobot narrowly (docs/policies.md).
+NO_CONTEXT_GAIN: set[str] = set()
 
 
 def _params(check_default: bool):

@@ -239,10 +239,12 @@ class RolloutWorker:
         start(np.ones(n, bool))
         while active.any():
             feed = ctx_norm if use_true else provider.estimate(obs)
-            actions = self.policy.act(obs, feed, deterministic=cfg.deterministic, rng=rng)
+            a = np.flatnonzero(active)
+            # the policy (the costliest network) acts for the active copies only; idle ones get 0
+            actions = np.zeros((n, *act_shape), act_dtype)
+            actions[a] = self.policy.act(obs[a], feed[a], deterministic=cfg.deterministic, rng=rng)
             if provider is not None:
                 provider.observe(actions)
-            a = np.flatnonzero(active)
             ti = t[a]
             act_buf[a, ti] = actions[a]
             est_buf[a, ti] = feed[a]

@@ -24,6 +24,10 @@ import numpy as np
 import torch
 
 MUJOCO_ENV = "halfcheetah"
+#: env copies per rollout actor in the rollout figures (and their raw baseline), and the step budget
+#: (full, quick) of one measurement: every copy runs whole episodes (200 steps for Pendulum, 1000
+#: for HalfCheetah), so a budget below copies x episode length leaves copies idle.
+LAYOUT = {"pendulum": (128, 100_000, 8_000), "halfcheetah": (32, 32_000, 2_000)}
 BENCH_FEATURES = {"pendulum": ("g",), "halfcheetah": ("mass_torso", "friction")}
 
 
@@ -76,17 +80,25 @@ def _setup_run(env: str, features: tuple[str, ...], arch: str, pdir: Path, url: 
     return pol, client, store, ident, cfgs
 
 
-def _raw_steps(env: str, num_envs: int, steps: int, seed: int = 0) -> float:
-    """Random-action stepping of the same SyncVectorEnv layout the workers use (resets included)."""
+def _raw_steps(env: str, num_envs: int, steps: int, seed: int = 0, gymnasium_copies: bool = False,
+               until: float | None = None) -> float:
+    """Random-action stepping of the same vectorised layout the workers use (resets included).
+
+    ``gymnasium_copies`` asks for gymnasium's own copies in a ``SyncVectorEnv`` where ``make_vec``
+    would give a NumPy batch (Pendulum): the layout the reference steps, for comparison.
+    ``until`` (a ``time.time()``) steps until then instead of for ``steps`` steps; the return is
+    then the number of steps taken.
+    """
     from ..envs import make_vec
 
-    venv = make_vec(env, [None] * num_envs, seed=seed)
+    kw = {"numpy_pendulum": False} if gymnasium_copies and env == "pendulum" else {}
+    venv = make_vec(env, [None] * num_envs, seed=seed, **kw)
     venv.action_space.seed(seed)
     venv.reset(seed=seed)
     done_any = np.zeros(num_envs, bool)
     n = 0
     t0 = time.perf_counter()
-    while n < steps:
+    while (time.time() < until) if until is not None else (n < steps):
         if done_any.any():
             venv.reset(options={"reset_mask": done_any})
         _, _, term, trunc, _ = venv.step(venv.action_space.sample())
@@ -94,17 +106,55 @@ def _raw_steps(env: str, num_envs: int, steps: int, seed: int = 0) -> float:
         n += num_envs
     dt = time.perf_counter() - t0
     venv.close()
-    return n / dt
+    return float(n) if until is not None else n / dt
 
 
-def _raw_worker(args) -> tuple[int, float, float]:
-    """(steps, start, end) of one process's random-action stepping (process start-up excluded)."""
+def _raw_worker(env: str, num_envs: int, seconds: float, seed: int, barrier, queue) -> None:
+    """One process of the 2-process raw figure: warm up, wait for the other, step for ``seconds``.
+
+    The barrier excludes process start-up and makes the two really run side by side; ``queue``
+    receives ``(steps, start, end)``.
+    """
     torch.set_num_threads(1)
-    env, num_envs, steps, seed = args
     _raw_steps(env, num_envs, num_envs * 4, seed)  # warm-up: imports, first allocations
+    barrier.wait()
     t0 = time.time()
-    rate = _raw_steps(env, num_envs, steps, seed)
-    return steps, t0, t0 + steps / rate
+    n = _raw_steps(env, num_envs, 0, seed, until=t0 + seconds)
+    queue.put((int(n), t0, time.time()))
+
+
+def _raw_two_processes(env: str, num_envs: int, seconds: float) -> float:
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    barrier, queue = ctx.Barrier(2), ctx.Queue()
+    procs = [ctx.Process(target=_raw_worker, args=(env, num_envs, seconds, s, barrier, queue)) for s in (0, 1)]
+    for p in procs:
+        p.start()
+    parts = [queue.get(timeout=600) for _ in procs]
+    for p in procs:
+        p.join()
+    # both processes' steps over the span from the first start to the last end
+    return sum(p[0] for p in parts) / (max(p[2] for p in parts) - min(p[1] for p in parts))
+
+
+def _inference_steps(pol, ident, num_envs: int, steps: int) -> float:
+    """Steps/s if an actor did nothing but run the estimator and the policy on its batch."""
+    from ..estimator.models import build
+    from ..estimator.online import EstimatorProvider
+
+    model = build(ident.spec)
+    prov = EstimatorProvider(model, ident.layout, num_envs)
+    obs = np.zeros((num_envs, ident.layout.obs_dim), np.float32)
+    prov.reset(np.ones(num_envs, bool), obs)
+    rng = np.random.default_rng(0)
+    n = 0
+    t0 = time.perf_counter()
+    while n < steps:
+        a = pol.act(obs, prov.estimate(obs), deterministic=False, rng=rng)
+        prov.observe(a)
+        n += num_envs
+    return n / (time.perf_counter() - t0)
 
 
 def _naive_steps(pol, ident, env: str, steps: int) -> float:
@@ -138,8 +188,6 @@ def _naive_steps(pol, ident, env: str, steps: int) -> float:
 
 def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJOCO_ENV),
                   arch: str = "mlp-narrow") -> dict:
-    import multiprocessing as mp
-
     import ray
 
     from ..envs import get_spec
@@ -149,7 +197,6 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
     torch.set_num_threads(1)
     out: dict = {"arch": arch, "per_env": {}}
     work = Path(tempfile.mkdtemp(prefix="fg-bench-"))
-    num_envs = 32
     with EmbeddedRedis(tcp=True) as server:
         owns = not ray.is_initialized()
         if owns:
@@ -163,17 +210,20 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                 except Exception as exc:  # a policy for this env cannot be had: say so, not a number
                     out["per_env"][env] = {"error": str(exc)}
                     continue
-                budget = (4000 if env == "pendulum" else 2000) if quick else (40000 if env == "pendulum" else 10000)
+                num_envs, full, small = LAYOUT.get(env, (32, 32_000, 2_000))
+                budget = small if quick else full
                 pol, client, store, ident, cfgs = _setup_run(env, feats, arch, pdir, server.url, f"bench-{env}",
                                                              num_envs)
                 res: dict = {"features": list(feats), "num_envs_per_actor": num_envs, "budget": budget}
                 # (a) raw random-action stepping, same layout: 1 process, and 2 processes in parallel
-                res["raw_steps_per_second_1"] = _raw_steps(env, num_envs, budget)
-                with mp.get_context("spawn").Pool(2) as pool:
-                    parts = pool.map(_raw_worker, [(env, num_envs, budget // 2, s) for s in (0, 1)])
-                # both processes' steps over the span from the first start to the last end
-                res["raw_steps_per_second_2"] = sum(p[0] for p in parts) / (
-                    max(p[2] for p in parts) - min(p[1] for p in parts))
+                secs = 1.0 if quick else 3.0
+                res["raw_steps_per_second_1"] = _raw_steps(env, num_envs, 0, until=time.time() + secs) / secs
+                if env == "pendulum":  # gymnasium's Pendulum copies stepped one by one, for comparison
+                    res["raw_gymnasium_copies_steps_per_second_1"] = _raw_steps(
+                        env, num_envs, 0, gymnasium_copies=True, until=time.time() + secs) / secs
+                res["raw_steps_per_second_2"] = _raw_two_processes(env, num_envs, secs)
+                # the networks alone (policy + estimator on the same batch, no env, no store)
+                res["inference_only_steps_per_second_1"] = _inference_steps(pol, ident, num_envs, budget)
                 # (b) naive loop
                 res["naive_steps_per_second"] = _naive_steps(pol, ident, env, max(500, budget // 10))
                 # the real rollout actors (round 2: estimator of version 1 in the loop)
@@ -196,6 +246,11 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                 res["raw_steps_per_second"] = res[f"raw_steps_per_second_{best}"]
                 res["ratio_vs_raw"] = res["steps_per_second"] / res["raw_steps_per_second"]
                 res["ratio_vs_naive"] = res["steps_per_second"] / res["naive_steps_per_second"]
+                res["ratio_1_actor_vs_inference_only"] = (res["steps_per_second_1"]
+                                                          / res["inference_only_steps_per_second_1"])
+                if "raw_gymnasium_copies_steps_per_second_1" in res:
+                    res["ratio_1_actor_vs_raw_gymnasium_copies"] = (
+                        res["steps_per_second_1"] / res["raw_gymnasium_copies_steps_per_second_1"])
                 store.drop()
                 client.close()
                 out["per_env"][env] = res
@@ -204,7 +259,8 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                 ray.shutdown()
     p = out["per_env"].get("pendulum", {})
     for k in ("steps_per_second", "raw_steps_per_second", "naive_steps_per_second", "ratio_vs_raw",
-              "ratio_vs_naive", "best_actors", "scaling_2_vs_1"):
+              "ratio_vs_naive", "best_actors", "scaling_2_vs_1", "inference_only_steps_per_second_1",
+              "raw_gymnasium_copies_steps_per_second_1"):
         if k in p:
             out[k] = p[k]
     return out

@@ -2,9 +2,10 @@
 
 ``run_store_bench(quick)`` measures, in one process on one server (an embedded one unless a URL
 is given): trajectory ingest through ``TrajectoryStore.add`` (encode + schema check + pipelined
-MULTI/EXEC + index script) against raw redis-py pipelined SETs of the very same payload bytes in the
-same batch size; reading everything back (decode + checks); and ``end_round`` deleting 50% (and
-10%) of 100,000 stored trajectories (10,000 in quick mode).
+SETs + index script) against raw redis-py pipelined SETs of the very same payload bytes in the
+same batch size, alternating over ``reps`` pairs (the ratio is the median of the pairs' ratios);
+reading everything back (decode + checks); and ``end_round`` deleting 50% (and 10%) of 100,000
+stored trajectories (10,000 in quick mode).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def _trajs(run_id: str, n: int, T: int, obs_dim: int, act_dim: int, round: int =
     return out
 
 
-def run_store_bench(quick: bool = False, url: str | None = None, reps: int = 3, binary: str | None = None) -> dict:
+def run_store_bench(quick: bool = False, url: str | None = None, reps: int = 7, binary: str | None = None) -> dict:
     """Measure the store; returns a JSON-ready dict of figures (see the module docstring).
 
     ``url``: an external server (default: a new embedded one, from ``binary`` if given).
@@ -93,6 +94,9 @@ def run_store_bench(quick: bool = False, url: str | None = None, reps: int = 3, 
             ingest_times.append(time.perf_counter() - t0)
             ingest_cpu.append(cpu_delta(c0, cpu()))
         t_raw, t_ing = statistics.median(raw_times), statistics.median(ingest_times)
+        # Raw and store ingest alternate, so each pair shares the machine's state of the moment:
+        # the ratio is the median over the pairs (load bursts on the shared cores hit both sides).
+        pair_ratios = sorted(r / i for r, i in zip(raw_times, ingest_times))
 
         read_times = []
         for _ in range(reps):
@@ -140,7 +144,9 @@ def run_store_bench(quick: bool = False, url: str | None = None, reps: int = 3, 
             "trajectory_bytes": round(mb * 1e6 / n_ingest),
             "ingest_mb_per_second": mb / t_ing,
             "raw_mb_per_second": mb / t_raw,
-            "ratio_vs_raw": t_raw / t_ing,
+            "ratio_vs_raw": statistics.median(pair_ratios),
+            "ratio_vs_raw_pairs": pair_ratios,
+            "ingest_repetitions": reps,
             "ingest_trajectories_per_second": n_ingest / t_ing,
             "read_trajectories_per_second": n_ingest / t_read,
             "read_mb_per_second": mb / t_read,

@@ -523,3 +523,20 @@ def test_payloads_of_a_boundary_whose_caller_died_are_freed_later(client, run_id
     s.add(make_round(run_id, 2, 10))
     s.end_round(2, Deletion.none())
     assert payload_keys(client, s) == s.count() == 30
+
+
+def test_written_payloads_are_the_codec_bytes_and_errors_leave_the_connection_usable(client, run_id):
+    """add() writes its own RESP stream: the stored value must be exactly encode(t), and an error
+    reply in the middle of a batch must neither desynchronise nor poison the connection."""
+    from forgetful.store.trajectory import encode
+
+    s = new_store(client, run_id, template=make_trajectory(run_id, T=300, obs_dim=17, act_dim=6), batch_size=4)
+    trajs = [make_trajectory(run_id, episode=e, T=300 + e, obs_dim=17, act_dim=6, estimates=True) for e in range(9)]
+    assert s.add(trajs) == 9
+    for t in trajs:
+        assert client.get(s.keys.payload(t.id)) == encode(t)
+    client.script_flush()  # the index script's reply is an error (NOSCRIPT): reloaded, batch retried
+    more = [make_trajectory(run_id, episode=e, T=300, obs_dim=17, act_dim=6, estimates=True) for e in range(9, 14)]
+    assert s.add(more) == 5
+    assert s.count() == 14 and client.ping()
+    assert [t.id for t in s.read()] and len(s.read()) == 14

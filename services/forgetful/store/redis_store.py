@@ -185,68 +185,94 @@ class TrajectoryStore:
             i = j
         return new
 
-    def _encode_batch(self, trajs: Sequence[Trajectory]) -> list[memoryview]:
-        """Encode ``trajs`` into this store's reusable buffer; returns one view per trajectory.
+    def _encode_batch(self, trajs: Sequence[Trajectory], keys: Sequence[bytes]) -> memoryview:
+        """``SET key payload`` for every trajectory as one RESP byte stream in a reusable buffer.
 
-        Why a reusable buffer: a fresh 100 KB bytes object per trajectory (and another when the
-        client packs the command) costs the kernel two dozen page faults each - more than the
-        copy itself. The views are valid until the next call; _write sends them before that.
+        Why by hand: redis-py (with hiredis) packs each command into a fresh bytes object, a second
+        copy of every 100 KB payload, on freshly allocated pages that cost the kernel more page
+        faults than the copy itself. Here each payload is encoded once, straight into its place in
+        the command stream, and the buffer is reused. The view is valid until the next call;
+        _write sends it before that.
         """
         parts = [encode_parts(t) for t in trajs]
-        lengths = [sum(len(p) for p in ps) for ps in parts]
-        total = sum(lengths)
+        heads = []
+        total = 0
+        for k, ps in zip(keys, parts):
+            n = sum(len(p) for p in ps)
+            h = b"*3\r\n$3\r\nSET\r\n$%d\r\n%b\r\n$%d\r\n" % (len(k), k, n)
+            heads.append(h)
+            total += len(h) + n + 2
         if self._arena is None or len(self._arena) < total:
             self._arena = bytearray(max(total, 2 * len(self._arena or b"")))
-        arena, view, out, off = self._arena, memoryview(self._arena), [], 0
-        for ps, n in zip(parts, lengths):
-            start = off
-            for p in ps:
+        arena, off = self._arena, 0
+        for h, ps in zip(heads, parts):
+            for p in (h, *ps, b"\r\n"):
                 end = off + len(p)
                 arena[off:end] = p
                 off = end
-            out.append(view[start:off])
-        return out
+        return memoryview(arena)[:off]
 
     def _write(self, trajs: Sequence[Trajectory], stored_before: int) -> int:
         with self._lock:  # the encode buffer is reused: one batch in flight per store object
             return self._write_locked(trajs, stored_before)
 
     def _write_locked(self, trajs: Sequence[Trajectory], stored_before: int) -> int:
-        payloads = self._encode_batch(trajs)
-        args: list = []
         keys = [self.keys.idx, self.keys.count, self.keys.stat]
-        writes = []  # one per trajectory, duplicates included (the script pairs KEYS and ARGV)
-        for t, p in zip(trajs, payloads):
+        payload_keys, args = [], []  # one per trajectory, duplicates included (the script pairs KEYS and ARGV)
+        for t in trajs:
             tid = t.id
-            writes.append((self.keys.payload(tid), p))
+            payload_keys.append(self.keys.payload(tid))
             args += [tid, int(t.round), t.steps, index_score(t.round, t.steps)]
-        keys += [k for k, _ in writes]
+        keys += payload_keys
+        stream = self._encode_batch(trajs, [k.encode() for k in payload_keys])
         # No MULTI: the payload SETs run as they stream in (a transaction would hold them until
         # EXEC and double the wait), and the index script is the commit point - atomic, and it
         # indexes only payloads that are really there. A payload whose index step never ran is
         # invisible to readers and counts (no index entry) and is indexed by a retry.
         for attempt in (0, 1):
-            pipe = self.client.pipeline(transaction=False)
-            for key, p in writes:
-                pipe.set(key, p)
-            pipe.evalsha(self._index.sha, len(keys), *keys, *args)
-            try:
-                res = pipe.execute()
-                break
-            except NoScriptError:
-                if attempt:
-                    raise
+            replies = self._exchange(stream, len(trajs), ("EVALSHA", self._index.sha, len(keys), *keys, *args))
+            errors = [r for r in replies if isinstance(r, ResponseError)]
+            if isinstance(replies[-1], NoScriptError) and not attempt:
                 self.client.script_load(lua.INDEX)  # a restarted or flushed server
-            except OutOfMemoryError as e:
-                raise self._oom(e, stored_before) from None
-            except ResponseError as e:
-                if "OOM" in str(e):
+                continue
+            for e in errors:
+                if isinstance(e, OutOfMemoryError) or "OOM" in str(e):
                     raise self._oom(e, stored_before) from None
-                raise
-        new, late = int(res[-1][0]), int(res[-1][1])
+            if errors:
+                raise errors[0]
+            break
+        new, late = int(replies[-1][0]), int(replies[-1][1])
         if late:
             log.warning("run %s: refused %d trajectories of rounds that have already ended", self.run_id, late)
         return new
+
+    def _exchange(self, stream: memoryview, n_sets: int, last: tuple) -> list:
+        """Send the SET stream and the ``last`` command on one connection; the n_sets + 1 replies.
+
+        Error replies are returned, not raised, so every reply is read and the connection stays in
+        step. A lost connection is retried with the client's retry policy (as redis-py's pipelines
+        do): the whole exchange is idempotent.
+        """
+        pool = self.client.connection_pool
+        conn = pool.get_connection()
+
+        def once() -> list:
+            conn.send_packed_command([stream, *conn.pack_command(*last)])
+            replies = []
+            for _ in range(n_sets + 1):
+                try:
+                    replies.append(conn.read_response())
+                except ResponseError as e:
+                    replies.append(e)
+            return replies
+
+        try:
+            return conn.retry.call_with_retry(once, lambda error, *_: conn.disconnect())
+        except BaseException:
+            conn.disconnect()  # replies may be left unread on it
+            raise
+        finally:
+            pool.release(conn)
 
     def _oom(self, e: Exception, stored_before: int) -> StoreError:
         why = str(e).split("caused error: ")[-1]  # without redis-py's echo of the command and its bytes

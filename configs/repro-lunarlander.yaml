@@ -1,6 +1,6 @@
-# The LunarLander half of the reproduction, same scale as configs/repro-pendulum.yaml.
-# NOT run for docs/results.md: its policy landed after the pendulum sweep had taken the machine's
-# CPU budget. Evaluation costs about 3x pendulum's (episodes up to 1000 steps).
+# The LunarLander part of the reproduction, same scale as configs/repro-pendulum.yaml (see
+# docs/results.md for what was run). Blocks are written seed by seed, so a sweep stopped early
+# holds complete seeds; running the same command again resumes it.
 #   forgetful sweep configs/repro-lunarlander.yaml --out /tmp/repro-lunarlander
 name: repro-lunarlander
 parallel: 2

@@ -90,8 +90,9 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
 
     Work is cut into waves of ``batch`` (context, episode) slots. In each wave every slot starts a
     fresh episode (the provider's ``reset`` is called once, for all slots of the wave) and runs to
-    termination or truncation; a slot that finished is no longer stepped (the provider still sees
-    its last observation, and action 0, until the wave ends). ``provider_factory`` receives the
+    termination or truncation; a slot that finished is no longer stepped (or, in a batch that is
+    stepped whole - Brax, the NumPy Pendulum - its results are ignored): the provider still sees
+    its last observation, and action 0, until the wave ends. ``provider_factory`` receives the
     wave's raw contexts (N, F), N <= batch, and returns the provider for that wave.
     ``max_steps`` (optional) cuts every episode after that many steps (for quick checks).
     ``seed_ids`` (default ``0..M-1``) is the context index each row's reset seeds derive from.

@@ -12,18 +12,11 @@ settings:
   eval_contexts_per_set: 10
   eval_episodes: 10
   actors: 1
-grid:
+grid:  # random deletion only: the paper's strategy comparison covers Pendulum and LunarLander
   - &random
     seed: 0
     estimator: [mlp-wide, mlp-narrow, lstm, gru]
     deletion: random
     alpha: [0.5, 0.8, 0.9, 1.0]
-  - &strategies
-    seed: 0
-    estimator: [mlp-wide, mlp-narrow, lstm, gru]
-    deletion: [stale, uniform]
-    alpha: 0.8
   - {<<: *random, seed: 1}
-  - {<<: *strategies, seed: 1}
   - {<<: *random, seed: 2}
-  - {<<: *strategies, seed: 2}

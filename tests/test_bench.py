@@ -18,7 +18,7 @@ def test_bench_all_quick_reports_positive_figures(tmp_path) -> None:
     res = json.loads(p.stdout)
     want = {
         "rollout": ["steps_per_second", "raw_steps_per_second", "naive_steps_per_second", "ratio_vs_raw",
-                    "ratio_vs_naive"],
+                    "ratio_vs_naive", "inference_only_steps_per_second_1", "raw_gymnasium_copies_steps_per_second_1"],
         "learner": ["samples_per_second", "bare_samples_per_second", "ratio_vs_bare"],
         "store": ["ingest_mb_per_second", "raw_mb_per_second", "ratio_vs_raw", "delete_half_of_100k_seconds"],
         "run": ["seconds", "collect", "train", "publish", "delete", "evaluate"],

@@ -27,3 +27,7 @@ grid:
   - {<<: *strategies, seed: 1}
   - {<<: *random, seed: 2}
   - {<<: *strategies, seed: 2}
+  - {<<: *random, seed: 3}
+  - {<<: *strategies, seed: 3}
+  - {<<: *random, seed: 4}
+  - {<<: *strategies, seed: 4}

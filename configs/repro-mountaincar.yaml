@@ -20,3 +20,5 @@ grid:  # random deletion only: the paper's strategy comparison covers Pendulum a
     alpha: [0.5, 0.8, 0.9, 1.0]
   - {<<: *random, seed: 1}
   - {<<: *random, seed: 2}
+  - {<<: *random, seed: 3}
+  - {<<: *random, seed: 4}

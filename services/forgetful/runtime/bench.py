@@ -80,47 +80,58 @@ def _setup_run(env: str, features: tuple[str, ...], arch: str, pdir: Path, url: 
     return pol, client, store, ident, cfgs
 
 
-def _raw_steps(env: str, num_envs: int, steps: int, seed: int = 0, gymnasium_copies: bool = False,
-               until: float | None = None) -> float:
-    """Random-action stepping of the same vectorised layout the workers use (resets included).
-
-    ``gymnasium_copies`` asks for gymnasium's own copies in a ``SyncVectorEnv`` where ``make_vec``
-    would give a NumPy batch (Pendulum): the layout the reference steps, for comparison.
-    ``until`` (a ``time.time()``) steps until then instead of for ``steps`` steps; the return is
-    then the number of steps taken.
-    """
+def _raw_venv(env: str, num_envs: int, seed: int = 0, gymnasium_copies: bool = False):
+    """The vectorised layout the workers use, reset; ``gymnasium_copies`` asks for gymnasium's own
+    copies in a ``SyncVectorEnv`` where ``make_vec`` would give a NumPy batch (Pendulum): the layout
+    the reference steps, for comparison."""
     from ..envs import make_vec
 
     kw = {"numpy_pendulum": False} if gymnasium_copies and env == "pendulum" else {}
     venv = make_vec(env, [None] * num_envs, seed=seed, **kw)
     venv.action_space.seed(seed)
     venv.reset(seed=seed)
+    return venv
+
+
+def _raw_run(venv, num_envs: int, steps: int = 0, seconds: float | None = None) -> tuple[int, float]:
+    """Random-action stepping (resets included) for ``steps`` steps or ``seconds``: (steps, seconds)."""
     done_any = np.zeros(num_envs, bool)
     n = 0
     t0 = time.perf_counter()
-    while (time.time() < until) if until is not None else (n < steps):
+    end = t0 + seconds if seconds is not None else None
+    while (time.perf_counter() < end) if end is not None else (n < steps):
         if done_any.any():
             venv.reset(options={"reset_mask": done_any})
         _, _, term, trunc, _ = venv.step(venv.action_space.sample())
         done_any = np.asarray(term, bool) | np.asarray(trunc, bool)
         n += num_envs
-    dt = time.perf_counter() - t0
+    return n, time.perf_counter() - t0
+
+
+def _raw_steps(env: str, num_envs: int, seconds: float, seed: int = 0, gymnasium_copies: bool = False) -> float:
+    """Steps/s of random-action stepping in the workers' layout; construction and a short warm-up
+    are outside the timed window."""
+    venv = _raw_venv(env, num_envs, seed, gymnasium_copies)
+    _raw_run(venv, num_envs, steps=num_envs * 4)
+    n, dt = _raw_run(venv, num_envs, seconds=seconds)
     venv.close()
-    return float(n) if until is not None else n / dt
+    return n / dt
 
 
 def _raw_worker(env: str, num_envs: int, seconds: float, seed: int, barrier, queue) -> None:
-    """One process of the 2-process raw figure: warm up, wait for the other, step for ``seconds``.
+    """One process of the 2-process raw figure: build and warm up, wait for the other, step.
 
-    The barrier excludes process start-up and makes the two really run side by side; ``queue``
-    receives ``(steps, start, end)``.
+    The barrier excludes process start-up and env construction and makes the two really run side
+    by side; ``queue`` receives ``(steps, start, end)``.
     """
     torch.set_num_threads(1)
-    _raw_steps(env, num_envs, num_envs * 4, seed)  # warm-up: imports, first allocations
+    venv = _raw_venv(env, num_envs, seed)
+    _raw_run(venv, num_envs, steps=num_envs * 4)  # warm-up: first allocations
     barrier.wait()
     t0 = time.time()
-    n = _raw_steps(env, num_envs, 0, seed, until=t0 + seconds)
-    queue.put((int(n), t0, time.time()))
+    n, dt = _raw_run(venv, num_envs, seconds=seconds)
+    venv.close()
+    queue.put((int(n), t0, t0 + dt))
 
 
 def _raw_two_processes(env: str, num_envs: int, seconds: float) -> float:
@@ -217,10 +228,10 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                 res: dict = {"features": list(feats), "num_envs_per_actor": num_envs, "budget": budget}
                 # (a) raw random-action stepping, same layout: 1 process, and 2 processes in parallel
                 secs = 1.0 if quick else 3.0
-                res["raw_steps_per_second_1"] = _raw_steps(env, num_envs, 0, until=time.time() + secs) / secs
+                res["raw_steps_per_second_1"] = _raw_steps(env, num_envs, secs)
                 if env == "pendulum":  # gymnasium's Pendulum copies stepped one by one, for comparison
-                    res["raw_gymnasium_copies_steps_per_second_1"] = _raw_steps(
-                        env, num_envs, 0, gymnasium_copies=True, until=time.time() + secs) / secs
+                    res["raw_gymnasium_copies_steps_per_second_1"] = _raw_steps(env, num_envs, secs,
+                                                                                gymnasium_copies=True)
                 res["raw_steps_per_second_2"] = _raw_two_processes(env, num_envs, secs)
                 # the networks alone (policy + estimator on the same batch, no env, no store)
                 res["inference_only_steps_per_second_1"] = _inference_steps(pol, ident, num_envs, budget)

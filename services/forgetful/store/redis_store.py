@@ -254,7 +254,10 @@ class TrajectoryStore:
         do): the whole exchange is idempotent.
         """
         pool = self.client.connection_pool
-        conn = pool.get_connection()
+        try:
+            conn = pool.get_connection()
+        except TypeError:  # redis-py before 5.3 wants a command name
+            conn = pool.get_connection("SET")
 
         def once() -> list:
             conn.send_packed_command([stream, *conn.pack_command(*last)])

@@ -1,7 +1,6 @@
 # Reproduction sweep behind docs/results.md, at a stated smaller scale than the paper
-# (the paper: 6 rounds x 20,000 steps, 5 sets x 100 contexts, 5 seeds). This machine has 2 CPU
-# cores shared with other work, and the whole sweep had to fit in about 40 minutes of wall time:
-# 4 rounds x 5,000 steps, 5 sets x 10 contexts x 10 episodes (J* reused from the policy artifact,
+# (the paper: 6 rounds x 20,000 steps, 5 sets x 100 contexts, 5 seeds). On this 2-core machine
+# the 120 runs took about 20 minutes: 4 rounds x 5,000 steps, 5 sets x 10 contexts x 10 episodes (J* reused from the policy artifact,
 # which was measured with 10 episodes), 1 rollout actor per run, 2 runs at once.
 #   forgetful sweep configs/repro-pendulum.yaml --out /tmp/repro-pendulum
 # Blocks are written seed by seed so that a sweep stopped early holds complete seeds.

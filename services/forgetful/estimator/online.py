@@ -10,8 +10,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..inference import MLPForward
 from .features import HistoryLayout, OnlineHistory
-from .models import RecurrentEstimator
+from .models import MLPEstimator, RecurrentEstimator
 
 
 class EstimatorProvider:
@@ -24,6 +25,8 @@ class EstimatorProvider:
         self.history = OnlineHistory(layout, n)
         self.recurrent = isinstance(model, RecurrentEstimator)
         self._state = model.initial_state(n) if self.recurrent else None
+        # the MLPs run through MLPForward: the same outputs without the per-layer module overhead
+        self._forward = MLPForward.of(model.net) if isinstance(model, MLPEstimator) else None
 
     def reset(self, mask: np.ndarray, obs: np.ndarray | None = None) -> None:
         mask = np.asarray(mask, bool)
@@ -35,13 +38,15 @@ class EstimatorProvider:
             else:
                 self._state = self._state.masked_fill(m[None, :, None], 0.0)
 
-    @torch.no_grad()
     def estimate(self, obs: np.ndarray) -> np.ndarray:
         x = torch.from_numpy(self.history.features(obs))
-        if self.recurrent:
-            y, self._state = self.model.step(x, self._state)
-        else:
-            y = self.model(x)
+        if self._forward is not None:
+            return self._forward(x).numpy()
+        with torch.no_grad():  # the recurrent state is carried between calls: no inference tensors
+            if self.recurrent:
+                y, self._state = self.model.step(x, self._state)
+            else:
+                y = self.model(x)
         return y.numpy()
 
     def observe(self, actions: np.ndarray) -> None:

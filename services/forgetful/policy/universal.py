@@ -159,6 +159,7 @@ class SB3Net:
         if not self.discrete:
             self.low = space.low.astype(np.float32)
             self.high = space.high.astype(np.float32)
+        self._fast = _fast_forward(algo, self.policy)
 
     def _unscale(self, a: np.ndarray) -> np.ndarray:
         # SB3's squashed actors (SAC, TD3/DDPG) work in [-1, 1].
@@ -167,8 +168,15 @@ class SB3Net:
     def act(self, obs: np.ndarray, deterministic: bool, rng: np.random.Generator | None) -> np.ndarray:
         import torch
 
+        x = torch.as_tensor(obs, dtype=torch.float32)
+        if self._fast is not None and x.dim() == 2:
+            out = self._fast(x)
+            if self.algo == "dqn":
+                return self._dqn_actions(out.numpy(), deterministic, rng)
+            if self.algo in ("ddpg", "td3"):
+                return self._ddpg_actions(out.numpy(), deterministic, rng)
+            return self._sac_actions(out[0].numpy(), out[1].numpy(), deterministic, rng)
         with torch.no_grad():
-            x = torch.as_tensor(obs, dtype=torch.float32)
             p = self.policy
             if self.algo == "ppo":
                 dist = p.get_distribution(x)
@@ -183,24 +191,73 @@ class SB3Net:
                     mean = mean + std * rng.standard_normal(mean.shape)
                 return np.clip(mean, self.low, self.high).astype(np.float32)
             if self.algo == "dqn":
-                q = p.q_net(x).numpy()
-                a = q.argmax(axis=1).astype(np.int64)
-                if not deterministic:
-                    explore = rng.random(len(a)) < self.eps
-                    a = np.where(explore, rng.integers(q.shape[1], size=len(a)), a).astype(np.int64)
-                return a
+                return self._dqn_actions(p.q_net(x).numpy(), deterministic, rng)
             if self.algo in ("ddpg", "td3"):
-                a = p.actor(x).numpy()
-                if not deterministic:
-                    a = a + self.noise * rng.standard_normal(a.shape)
-                return np.clip(self._unscale(np.clip(a, -1.0, 1.0)), self.low, self.high).astype(np.float32)
+                return self._ddpg_actions(p.actor(x).numpy(), deterministic, rng)
             if self.algo == "sac":
                 mean, log_std, _ = p.actor.get_action_dist_params(x)
-                u = mean.numpy()
-                if not deterministic:
-                    u = u + np.exp(log_std.numpy()) * rng.standard_normal(u.shape)
-                return np.clip(self._unscale(np.tanh(u)), self.low, self.high).astype(np.float32)
+                return self._sac_actions(mean.numpy(), log_std.numpy(), deterministic, rng)
         raise ForgetfulError(f"unknown SB3 algorithm {self.algo!r}")
+
+    def _dqn_actions(self, q: np.ndarray, deterministic: bool, rng: np.random.Generator | None) -> np.ndarray:
+        a = q.argmax(axis=1).astype(np.int64)
+        if not deterministic:
+            explore = rng.random(len(a)) < self.eps
+            a = np.where(explore, rng.integers(q.shape[1], size=len(a)), a).astype(np.int64)
+        return a
+
+    def _ddpg_actions(self, a: np.ndarray, deterministic: bool, rng: np.random.Generator | None) -> np.ndarray:
+        if not deterministic:
+            a = a + self.noise * rng.standard_normal(a.shape)
+        return np.clip(self._unscale(np.clip(a, -1.0, 1.0)), self.low, self.high).astype(np.float32)
+
+    def _sac_actions(self, u: np.ndarray, log_std: np.ndarray, deterministic: bool,
+                     rng: np.random.Generator | None) -> np.ndarray:
+        if not deterministic:
+            u = u + np.exp(log_std) * rng.standard_normal(u.shape)
+        return np.clip(self._unscale(np.tanh(u)), self.low, self.high).astype(np.float32)
+
+
+def _fast_forward(algo: str, policy: Any):
+    """The network's output for a (N, D) float32 batch through :class:`~forgetful.inference.MLPForward`
+    (bit-identical to the SB3 module), or None where the network is not a plain MLP on flat input.
+
+    DDPG/TD3: the actor's tanh output; DQN: the Q-values; SAC: ``(mean, clamped log_std)``. PPO keeps
+    SB3's distribution code.
+    """
+    import torch
+    import torch.nn.functional as F
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    from ..inference import MLPForward
+
+    if algo in ("ddpg", "td3", "sac"):
+        net = policy.actor
+    elif algo == "dqn":
+        net = policy.q_net
+    else:
+        return None
+    if not isinstance(net.features_extractor, FlattenExtractor):
+        return None
+    if algo in ("ddpg", "td3"):
+        return MLPForward.of(net.mu)
+    if algo == "dqn":
+        return MLPForward.of(net.q_net)
+    if net.use_sde or not isinstance(net.mu, torch.nn.Linear) or not isinstance(net.log_std, torch.nn.Linear):
+        return None
+    latent = MLPForward.of(net.latent_pi)
+    if latent is None:
+        return None
+    from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
+
+    mu, ls = net.mu, net.log_std
+
+    def sac(x):
+        with torch.inference_mode():
+            h = latent(x)
+            return F.linear(h, mu.weight, mu.bias), torch.clamp(F.linear(h, ls.weight, ls.bias),
+                                                                 LOG_STD_MIN, LOG_STD_MAX)
+    return sac
 
 
 def _sample_categorical(probs: np.ndarray, rng: np.random.Generator) -> np.ndarray:

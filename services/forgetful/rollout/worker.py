@@ -236,18 +236,25 @@ class RolloutWorker:
                 new += self.store.add(pending)
                 pending.clear()
 
+        every = np.arange(n)
         start(np.ones(n, bool))
         while active.any():
             feed = ctx_norm if use_true else provider.estimate(obs)
-            a = np.flatnonzero(active)
-            # the policy (the costliest network) acts for the active copies only; idle ones get 0
-            actions = np.zeros((n, *act_shape), act_dtype)
-            actions[a] = self.policy.act(obs[a], feed[a], deterministic=cfg.deterministic, rng=rng)
+            if active.all():  # most steps: no gathering of the active rows
+                a = every
+                actions = self.policy.act(obs, feed, deterministic=cfg.deterministic, rng=rng)
+                act_a, feed_a = actions, feed
+            else:
+                a = np.flatnonzero(active)
+                # the policy (the costliest network) acts for the active copies only; idle ones get 0
+                actions = np.zeros((n, *act_shape), act_dtype)
+                actions[a] = self.policy.act(obs[a], feed[a], deterministic=cfg.deterministic, rng=rng)
+                act_a, feed_a = actions[a], feed[a]
             if provider is not None:
                 provider.observe(actions)
             ti = t[a]
-            act_buf[a, ti] = actions[a]
-            est_buf[a, ti] = feed[a]
+            act_buf[a, ti] = act_a
+            est_buf[a, ti] = feed_a
             nobs, rew, term, trunc = self._step(a, actions, obs)
             rew_buf[a, ti] = np.asarray(rew, np.float32)[a]
             t[a] += 1

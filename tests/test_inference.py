@@ -1,0 +1,90 @@
+"""The lean MLP forward (`forgetful.inference`) gives exactly the modules' outputs, in the policies and
+the estimator provider alike, and refuses what it cannot run exactly."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from forgetful.estimator.features import HistoryLayout
+from forgetful.estimator.models import EstimatorSpec, build
+from forgetful.estimator.online import EstimatorProvider
+from forgetful.inference import MLPForward
+from forgetful.policy import algos
+from forgetful.policy.universal import SB3Net
+
+
+@pytest.mark.parametrize("act", [nn.ReLU, nn.Tanh, lambda: nn.ELU(0.7), lambda: nn.LeakyReLU(0.03)])
+def test_mlp_forward_is_bit_identical_to_the_module(act) -> None:
+    torch.manual_seed(0)
+    seq = nn.Sequential(nn.Flatten(), nn.Linear(7, 33), act(), nn.Linear(33, 5), act(), nn.Linear(5, 2))
+    fwd = MLPForward.of(seq)
+    assert fwd is not None
+    x = torch.randn(64, 7)
+    x0 = x.clone()
+    with torch.no_grad():
+        want = seq(x)
+    got = fwd(x)
+    assert torch.equal(got, want)
+    assert torch.equal(x, x0)  # the input is never written to
+    # a weight update loaded into the module in place is seen by the next call
+    seq.load_state_dict({k: v * 2 for k, v in seq.state_dict().items()})
+    with torch.no_grad():
+        assert torch.equal(fwd(x), seq(x)) and not torch.equal(fwd(x), want)
+
+
+def test_mlp_forward_refuses_what_it_cannot_run_exactly() -> None:
+    assert MLPForward.of(nn.Sequential(nn.Linear(3, 4), nn.Dropout(0.1))) is None
+    assert MLPForward.of(nn.Sequential(nn.ReLU(), nn.Linear(3, 4))) is None  # would write the input
+    assert MLPForward.of(nn.Sequential()) is None
+    assert MLPForward.of(nn.LSTM(3, 4)) is None
+    fwd = MLPForward.of(nn.Sequential(nn.Linear(3, 4)))
+    with pytest.raises(ValueError, match=r"\(N, features\).*\(2, 2, 3\)"):
+        fwd(torch.zeros(2, 2, 3))
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "td3", "sac", "dqn"])
+def test_sb3_fast_path_acts_exactly_like_the_sb3_modules(algo: str) -> None:
+    torch.manual_seed(1)
+    obs_space = gym.spaces.Box(-np.inf, np.inf, (5,), np.float32)
+    act_space = gym.spaces.Discrete(3) if algo == "dqn" else gym.spaces.Box(-2.0, 2.0, (2,), np.float32)
+    pk = {"net_arch": [32, 16], "activation": "tanh" if algo == "sac" else "relu"}
+    policy = algos.build_policy(algo, obs_space, act_space, pk)
+    manifest = {"hyperparameters": {"exploration_final_eps": 0.3, "action_noise_sigma": 0.2}}
+    fast = SB3Net(algo, policy, manifest)
+    slow = SB3Net(algo, policy, manifest)
+    assert fast._fast is not None
+    slow._fast = None
+    obs = np.random.default_rng(0).normal(size=(40, 5)).astype(np.float32)
+    for det in (True, False):
+        a = fast.act(obs, det, np.random.default_rng(3))
+        b = slow.act(obs, det, np.random.default_rng(3))
+        assert a.dtype == b.dtype and np.array_equal(a, b), (algo, det)
+
+
+def test_ppo_keeps_the_sb3_path() -> None:
+    space = gym.spaces.Box(-np.inf, np.inf, (4,), np.float32)
+    policy = algos.build_policy("ppo", space, gym.spaces.Discrete(2), {"net_arch": [8], "activation": "tanh"})
+    assert SB3Net("ppo", policy, {})._fast is None
+
+
+@pytest.mark.parametrize("arch", ["mlp-narrow", "mlp-wide"])
+def test_estimator_provider_fast_path_matches_the_module(arch: str) -> None:
+    torch.manual_seed(2)
+    layout = HistoryLayout(3, 1, 4, False)
+    model = build(EstimatorSpec(arch, layout.input_dim, 2))
+    fast, slow = EstimatorProvider(model, layout, 16), EstimatorProvider(model, layout, 16)
+    assert fast._forward is not None
+    slow._forward = None
+    rng = np.random.default_rng(0)
+    for p in (fast, slow):
+        p.reset(np.ones(16, bool))
+    for _ in range(6):
+        obs = rng.normal(size=(16, 3)).astype(np.float32)
+        acts = rng.normal(size=(16, 1)).astype(np.float32)
+        assert np.array_equal(fast.estimate(obs), slow.estimate(obs))
+        fast.observe(acts)
+        slow.observe(acts)

@@ -18,7 +18,9 @@ def test_bench_all_quick_reports_positive_figures(tmp_path) -> None:
     res = json.loads(p.stdout)
     want = {
         "rollout": ["steps_per_second", "raw_steps_per_second", "naive_steps_per_second", "ratio_vs_raw",
-                    "ratio_vs_naive", "inference_only_steps_per_second_1", "raw_gymnasium_copies_steps_per_second_1"],
+                    "ratio_vs_naive", "inference_only_steps_per_second_1", "raw_gymnasium_copies_steps_per_second_1",
+                    "matmul_only_steps_per_second_1", "ceiling_ratio_vs_raw", "matmul_ceiling_ratio_vs_raw",
+                    "ratio_1_actor_vs_ceiling"],
         "learner": ["samples_per_second", "bare_samples_per_second", "ratio_vs_bare"],
         "store": ["ingest_mb_per_second", "raw_mb_per_second", "ratio_vs_raw", "delete_half_of_100k_seconds"],
         "run": ["seconds", "collect", "train", "publish", "delete", "evaluate"],
@@ -28,7 +30,12 @@ def test_bench_all_quick_reports_positive_figures(tmp_path) -> None:
             v = res[part][k]
             assert isinstance(v, (int, float)) and v > 0, (part, k, v)
     # the MuJoCo environment is measured too
-    assert res["rollout"]["per_env"]["halfcheetah"]["steps_per_second"] > 0
+    hc = res["rollout"]["per_env"]["halfcheetah"]
+    for k in ("steps_per_second", "physics_only_steps_per_second_1", "physics_ceiling_ratio_vs_naive_2"):
+        assert hc[k] > 0, (k, hc[k])
+    # a ceiling is a ratio in (0, 1): raw_time / (raw_time + network_time)
+    for k in ("ceiling_ratio_vs_raw", "matmul_ceiling_ratio_vs_raw"):
+        assert 0 < res["rollout"][k] < 1, (k, res["rollout"][k])
 
 
 def test_bench_rejects_unknown_part() -> None:

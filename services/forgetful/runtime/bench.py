@@ -6,6 +6,10 @@ Every figure is a ratio against a baseline measured in the same call:
   written to a real Redis) against (a) the raw environment stepped with random actions in the same
   vectorised layout (the physical limit) and (b) a naive loop that steps one environment and calls
   the policy and the estimator once per step (the reference implementation's structure).
+  Beside them, the ceilings those ratios can reach: the networks alone on the same batch (and their
+  matrix products alone, the arithmetic floor of acting), and for MuJoCo the physics alone
+  (``mj_step`` without gymnasium); an actor must at least step the env *and* run its networks, so
+  its ratio against raw stepping is at most raw_time / (raw_time + network_time).
 * learner: estimator training samples/s against a bare PyTorch loop (same model, batch, data).
 * store: trajectory ingest against raw redis-py pipelined SETs of the same bytes; deletion time.
 * run: the default demo experiment end to end, split by phase.
@@ -168,6 +172,71 @@ def _inference_steps(pol, ident, num_envs: int, steps: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def _linear_layers(pol, ident) -> list | None:
+    """The ``nn.Linear`` layers an acting step runs (the policy's, then the estimator's), or None
+    where the policy is not a plain MLP (its arithmetic is then not a list of matrix products)."""
+    from ..estimator.models import MLPEstimator, build
+    from ..inference import MLPForward
+
+    fast = getattr(pol._net, "_fast", None)
+    est = build(ident.spec)
+    if not isinstance(fast, MLPForward) or not isinstance(est, MLPEstimator):
+        return None
+    return [lin for lin, _ in fast._layers + MLPForward.of(est.net)._layers if lin is not None]
+
+
+def _matmul_steps(layers: list, num_envs: int, seconds: float) -> float:
+    """Steps/s if an acting step were nothing but its networks' matrix products (``F.linear`` of
+    every layer on a batch of ``num_envs`` rows, float32, one thread): the arithmetic floor of
+    acting on this core, with no activation, no env, no Python around it."""
+    import torch.nn.functional as F
+
+    gen = torch.Generator().manual_seed(0)
+    xs = [torch.randn(num_envs, lin.in_features, generator=gen) for lin in layers]
+    with torch.inference_mode():
+        for x, lin in zip(xs, layers):  # warm-up
+            F.linear(x, lin.weight, lin.bias)
+        n = 0
+        t0 = time.perf_counter()
+        end = t0 + seconds
+        while time.perf_counter() < end:
+            for x, lin in zip(xs, layers):
+                F.linear(x, lin.weight, lin.bias)
+            n += num_envs
+        return n / (time.perf_counter() - t0)
+
+
+def _physics_steps(env: str, num_envs: int, seconds: float) -> float | None:
+    """Steps/s of MuJoCo's own ``mj_step`` (``frame_skip`` substeps per env step) on each copy's
+    model with random controls: the physics alone, without gymnasium's Python around it. None for
+    an environment that is not a gymnasium MuJoCo env."""
+    import mujoco
+
+    venv = _raw_venv(env, num_envs)
+    try:
+        copies = [e.unwrapped for e in getattr(venv, "envs", [])]
+        if not copies or not all(hasattr(u, "model") and hasattr(u, "frame_skip") for u in copies):
+            return None
+        rng = np.random.default_rng(0)
+        sims = []
+        for u in copies:
+            lo, hi = u.model.actuator_ctrlrange.T
+            sims.append((u.model, u.data, int(u.frame_skip), lo, hi))
+        for m, d, fs, lo, hi in sims:  # warm-up
+            mujoco.mj_step(m, d, nstep=fs)
+        n = 0
+        t0 = time.perf_counter()
+        end = t0 + seconds
+        while time.perf_counter() < end:
+            for m, d, fs, lo, hi in sims:
+                d.ctrl[:] = rng.uniform(lo, hi)
+                mujoco.mj_step(m, d, nstep=fs)
+            n += num_envs
+        return n / (time.perf_counter() - t0)
+    finally:
+        venv.close()
+
+
 def _naive_steps(pol, ident, env: str, steps: int) -> float:
     """One environment; the policy and the estimator called once per step (batch 1)."""
     from ..envs import make
@@ -233,8 +302,16 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                     res["raw_gymnasium_copies_steps_per_second_1"] = _raw_steps(env, num_envs, secs,
                                                                                 gymnasium_copies=True)
                 res["raw_steps_per_second_2"] = _raw_two_processes(env, num_envs, secs)
-                # the networks alone (policy + estimator on the same batch, no env, no store)
+                # the networks alone (policy + estimator on the same batch, no env, no store), and
+                # their matrix products alone (the arithmetic floor of acting)
                 res["inference_only_steps_per_second_1"] = _inference_steps(pol, ident, num_envs, budget)
+                layers = _linear_layers(pol, ident)
+                if layers is not None:
+                    res["matmul_only_steps_per_second_1"] = _matmul_steps(layers, num_envs, secs)
+                    res["macs_per_step"] = int(sum(lin.in_features * lin.out_features for lin in layers))
+                physics = _physics_steps(env, num_envs, secs)
+                if physics is not None:
+                    res["physics_only_steps_per_second_1"] = physics
                 # (b) naive loop
                 res["naive_steps_per_second"] = _naive_steps(pol, ident, env, max(500, budget // 10))
                 # the real rollout actors (round 2: estimator of version 1 in the loop)
@@ -259,6 +336,19 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                 res["ratio_vs_naive"] = res["steps_per_second"] / res["naive_steps_per_second"]
                 res["ratio_1_actor_vs_inference_only"] = (res["steps_per_second_1"]
                                                           / res["inference_only_steps_per_second_1"])
+                # Ceilings: an actor that did nothing but step the env and run the networks (or
+                # only their matrix products) takes the sum of the two times per step, so its ratio
+                # against raw stepping is at most raw_time / (raw_time + network_time). Two actors
+                # scale both sides alike, so the 1-process ceiling holds for any actor count.
+                raw1 = res["raw_steps_per_second_1"]
+                for src, dst in (("inference_only_steps_per_second_1", "ceiling_ratio_vs_raw"),
+                                 ("matmul_only_steps_per_second_1", "matmul_ceiling_ratio_vs_raw")):
+                    if src in res:
+                        res[dst] = 1.0 / (1.0 + raw1 / res[src])
+                res["ratio_1_actor_vs_ceiling"] = (res["steps_per_second_1"] / raw1) / res["ceiling_ratio_vs_raw"]
+                if physics is not None:
+                    # against the naive loop: with 2 cores, at most twice the physics alone
+                    res["physics_ceiling_ratio_vs_naive_2"] = 2 * physics / res["naive_steps_per_second"]
                 if "raw_gymnasium_copies_steps_per_second_1" in res:
                     res["ratio_1_actor_vs_raw_gymnasium_copies"] = (
                         res["steps_per_second_1"] / res["raw_gymnasium_copies_steps_per_second_1"])
@@ -271,7 +361,8 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
     p = out["per_env"].get("pendulum", {})
     for k in ("steps_per_second", "raw_steps_per_second", "naive_steps_per_second", "ratio_vs_raw",
               "ratio_vs_naive", "best_actors", "scaling_2_vs_1", "inference_only_steps_per_second_1",
-              "raw_gymnasium_copies_steps_per_second_1"):
+              "raw_gymnasium_copies_steps_per_second_1", "ceiling_ratio_vs_raw", "matmul_ceiling_ratio_vs_raw",
+              "matmul_only_steps_per_second_1", "ratio_1_actor_vs_ceiling"):
         if k in p:
             out[k] = p[k]
     return out

@@ -29,9 +29,12 @@ import torch
 
 MUJOCO_ENV = "halfcheetah"
 #: env copies per rollout actor in the rollout figures (and their raw baseline), and the step budget
-#: (full, quick) of one measurement: every copy runs whole episodes (200 steps for Pendulum, 1000
-#: for HalfCheetah), so a budget below copies x episode length leaves copies idle.
-LAYOUT = {"pendulum": (128, 100_000, 8_000), "halfcheetah": (32, 32_000, 2_000)}
+#: (full, quick) of one measurement. Every copy runs whole episodes (200 steps for Pendulum, 1000
+#: for HalfCheetah) and an episode reserves its steps when it starts, so a share below copies x
+#: episode length leaves copies idle: the full budgets are whole multiples of
+#: 2 actors x copies x episode length, so that 1 and 2 actors both run full batches throughout
+#: (Pendulum's is 8 of them: at ~300k steps/s a shorter window is mostly Ray call latency and noise).
+LAYOUT = {"pendulum": (128, 409_600, 8_000), "halfcheetah": (32, 64_000, 2_000)}
 BENCH_FEATURES = {"pendulum": ("g",), "halfcheetah": ("mass_torso", "friction")}
 
 
@@ -371,8 +374,8 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
 def bench_learner(quick: bool = False, arch: str = "mlp-narrow") -> dict:
     """``train_round`` against a bare loop on the same model, batch and data (same epochs).
 
-    Both are warmed up once, then alternated ``reps`` times; the medians are reported, so that a
-    burst of load on the shared machine does not land on one side only.
+    Both are warmed up once, then alternated ``reps`` times (which goes first alternates too); the
+    medians are reported, so that a burst of load on the shared machine does not land on one side only.
     """
     from ..estimator.features import HistoryLayout
     from ..estimator.models import EstimatorSpec, build
@@ -386,7 +389,7 @@ def bench_learner(quick: bool = False, arch: str = "mlp-narrow") -> dict:
                         rng.normal(size=(200, 1)).astype(np.float32), rng.uniform(0.5, 1.5, size=1))
            for _ in range(n_traj)]
     epochs = 1 if quick else 3
-    reps = 3
+    reps = 3 if quick else 5
     cfg = TrainConfig.for_arch(arch, max_epochs=epochs, min_epochs=epochs, patience=epochs, val_fraction=0.0)
     recurrent = arch in ("lstm", "gru")
     if recurrent:
@@ -432,9 +435,13 @@ def bench_learner(quick: bool = False, arch: str = "mlp-narrow") -> dict:
 
     ours(), bare()  # warm-up: lazy initialisation, allocator
     o, b = [], []
-    for _ in range(reps):
-        o.append(ours())
-        b.append(bare())
+    for r in range(reps):
+        if r % 2:
+            b.append(bare())
+            o.append(ours())
+        else:
+            o.append(ours())
+            b.append(bare())
     mo, mb = float(np.median(o)), float(np.median(b))
     return {"arch": arch, "samples_per_second": mo, "bare_samples_per_second": mb, "ratio_vs_bare": mo / mb,
             "repetitions": reps, "epochs": epochs, "batch_size": cfg.batch_size,

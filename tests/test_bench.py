@@ -31,7 +31,8 @@ def test_bench_all_quick_reports_positive_figures(tmp_path) -> None:
             assert isinstance(v, (int, float)) and v > 0, (part, k, v)
     # the MuJoCo environment is measured too
     hc = res["rollout"]["per_env"]["halfcheetah"]
-    for k in ("steps_per_second", "physics_only_steps_per_second_1", "physics_ceiling_ratio_vs_naive_2"):
+    for k in ("steps_per_second", "physics_only_steps_per_second_1", "physics_ceiling_ratio_vs_naive_2",
+              "physics_networks_ceiling_ratio_vs_naive_2"):
         assert hc[k] > 0, (k, hc[k])
     # a ceiling is a ratio in (0, 1): raw_time / (raw_time + network_time)
     for k in ("ceiling_ratio_vs_raw", "matmul_ceiling_ratio_vs_raw"):

@@ -240,8 +240,9 @@ def _physics_steps(env: str, num_envs: int, seconds: float) -> float | None:
         venv.close()
 
 
-def _naive_steps(pol, ident, env: str, steps: int) -> float:
-    """One environment; the policy and the estimator called once per step (batch 1)."""
+def _naive_steps(pol, ident, env: str, seconds: float, warmup: int = 200) -> float:
+    """One environment; the policy and the estimator called once per step (batch 1). ``warmup``
+    steps (first calls, allocations) run before the timed window of ``seconds``."""
     from ..envs import make
     from ..estimator.models import build
     from ..estimator.online import EstimatorProvider
@@ -252,21 +253,32 @@ def _naive_steps(pol, ident, env: str, steps: int) -> float:
     rng = np.random.default_rng(0)
     obs, _ = e.reset(seed=0)
     prov.reset(np.array([True]), obs[None])
-    buf_o, buf_a = [], []
-    t0 = time.perf_counter()
-    for _ in range(steps):
+    episode: list = []
+
+    def step() -> None:
+        nonlocal obs, episode
         o = np.asarray(obs, np.float32)[None]
-        c = prov.estimate(o)
-        a = pol.act(o, c, deterministic=False, rng=rng)
+        a = pol.act(o, prov.estimate(o), deterministic=False, rng=rng)
         prov.observe(a)
         obs, r, term, trunc, _ = e.step(a[0])
-        buf_o.append(obs)
-        buf_a.append(a[0])
+        episode.append((obs, a[0], r))  # what the reference keeps per step
         if term or trunc:
             obs, _ = e.reset()
             prov.reset(np.array([True]), np.asarray(obs, np.float32)[None])
-            buf_o, buf_a = [], []
-    return steps / (time.perf_counter() - t0)
+            episode = []
+
+    for _ in range(warmup):
+        step()
+    n = 0
+    t0 = time.perf_counter()
+    end = t0 + seconds
+    while time.perf_counter() < end:
+        for _ in range(64):
+            step()
+        n += 64
+    dt = time.perf_counter() - t0
+    e.close()
+    return n / dt
 
 
 def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJOCO_ENV),
@@ -316,7 +328,7 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                 if physics is not None:
                     res["physics_only_steps_per_second_1"] = physics
                 # (b) naive loop
-                res["naive_steps_per_second"] = _naive_steps(pol, ident, env, max(500, budget // 10))
+                res["naive_steps_per_second"] = _naive_steps(pol, ident, env, secs)
                 # the real rollout actors (round 2: estimator of version 1 in the loop)
                 Remote = ray.remote(num_cpus=1)(RolloutWorker)
                 train_ctx = pol.train_contexts().values
@@ -350,8 +362,12 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                         res[dst] = 1.0 / (1.0 + raw1 / res[src])
                 res["ratio_1_actor_vs_ceiling"] = (res["steps_per_second_1"] / raw1) / res["ceiling_ratio_vs_raw"]
                 if physics is not None:
-                    # against the naive loop: with 2 cores, at most twice the physics alone
-                    res["physics_ceiling_ratio_vs_naive_2"] = 2 * physics / res["naive_steps_per_second"]
+                    # against the naive loop, with 2 cores: at most twice the physics alone, and at
+                    # most twice (physics + networks) for an actor that steps MuJoCo with no gymnasium
+                    naive = res["naive_steps_per_second"]
+                    inf1 = res["inference_only_steps_per_second_1"]
+                    res["physics_ceiling_ratio_vs_naive_2"] = 2 * physics / naive
+                    res["physics_networks_ceiling_ratio_vs_naive_2"] = 2 / (1 / physics + 1 / inf1) / naive
                 if "raw_gymnasium_copies_steps_per_second_1" in res:
                     res["ratio_1_actor_vs_raw_gymnasium_copies"] = (
                         res["steps_per_second_1"] / res["raw_gymnasium_copies_steps_per_second_1"])

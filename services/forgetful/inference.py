@@ -65,7 +65,12 @@ class MLPForward:
                 if act is None or not layers:  # first: it would run in place on the caller's input
                     return None
                 layers.append((None, act))
-        return cls(layers) if layers and layers[0][0] is not None else None
+        return cls(layers) if layers else None
+
+    @property
+    def linears(self) -> list[nn.Linear]:
+        """The ``Linear`` layers in call order (their matrix products are the arithmetic of a call)."""
+        return [lin for lin, _ in self._layers if lin is not None]
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 2:

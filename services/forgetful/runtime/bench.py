@@ -185,7 +185,20 @@ def _linear_layers(pol, ident) -> list | None:
     est = build(ident.spec)
     if not isinstance(fast, MLPForward) or not isinstance(est, MLPEstimator):
         return None
-    return [lin for lin, _ in fast._layers + MLPForward.of(est.net)._layers if lin is not None]
+    return fast.linears + MLPForward.of(est.net).linears
+
+
+def _timed(fn, steps_per_call: int, seconds: float, calls_per_check: int = 1) -> float:
+    """Steps/s of calling ``fn`` (``steps_per_call`` env steps a call) for ``seconds``; the clock
+    is read every ``calls_per_check`` calls."""
+    n = 0
+    t0 = time.perf_counter()
+    end = t0 + seconds
+    while time.perf_counter() < end:
+        for _ in range(calls_per_check):
+            fn()
+        n += steps_per_call * calls_per_check
+    return n / (time.perf_counter() - t0)
 
 
 def _matmul_steps(layers: list, num_envs: int, seconds: float) -> float:
@@ -195,18 +208,15 @@ def _matmul_steps(layers: list, num_envs: int, seconds: float) -> float:
     import torch.nn.functional as F
 
     gen = torch.Generator().manual_seed(0)
-    xs = [torch.randn(num_envs, lin.in_features, generator=gen) for lin in layers]
-    with torch.inference_mode():
-        for x, lin in zip(xs, layers):  # warm-up
+    pairs = [(torch.randn(num_envs, lin.in_features, generator=gen), lin) for lin in layers]
+
+    def products() -> None:
+        for x, lin in pairs:
             F.linear(x, lin.weight, lin.bias)
-        n = 0
-        t0 = time.perf_counter()
-        end = t0 + seconds
-        while time.perf_counter() < end:
-            for x, lin in zip(xs, layers):
-                F.linear(x, lin.weight, lin.bias)
-            n += num_envs
-        return n / (time.perf_counter() - t0)
+
+    with torch.inference_mode():
+        products()  # warm-up
+        return _timed(products, num_envs, seconds)
 
 
 def _physics_steps(env: str, num_envs: int, seconds: float) -> float | None:
@@ -221,21 +231,21 @@ def _physics_steps(env: str, num_envs: int, seconds: float) -> float | None:
         if not copies or not all(hasattr(u, "model") and hasattr(u, "frame_skip") for u in copies):
             return None
         rng = np.random.default_rng(0)
-        sims = []
-        for u in copies:
-            lo, hi = u.model.actuator_ctrlrange.T
-            sims.append((u.model, u.data, int(u.frame_skip), lo, hi))
-        for m, d, fs, lo, hi in sims:  # warm-up
-            mujoco.mj_step(m, d, nstep=fs)
-        n = 0
-        t0 = time.perf_counter()
-        end = t0 + seconds
-        while time.perf_counter() < end:
-            for m, d, fs, lo, hi in sims:
-                d.ctrl[:] = rng.uniform(lo, hi)
+        lo, hi = copies[0].model.actuator_ctrlrange.T
+        # random controls drawn beforehand (64 steps' worth, cycled) so that drawing them is not timed
+        ctrls = rng.uniform(lo, hi, size=(64, len(copies), len(lo)))
+        sims = [(u.model, u.data, int(u.frame_skip)) for u in copies]
+        t = 0
+
+        def step_all() -> None:
+            nonlocal t
+            for (m, d, fs), c in zip(sims, ctrls[t % 64]):
+                d.ctrl[:] = c
                 mujoco.mj_step(m, d, nstep=fs)
-            n += num_envs
-        return n / (time.perf_counter() - t0)
+            t += 1
+
+        step_all()  # warm-up
+        return _timed(step_all, num_envs, seconds)
     finally:
         venv.close()
 
@@ -269,16 +279,9 @@ def _naive_steps(pol, ident, env: str, seconds: float, warmup: int = 200) -> flo
 
     for _ in range(warmup):
         step()
-    n = 0
-    t0 = time.perf_counter()
-    end = t0 + seconds
-    while time.perf_counter() < end:
-        for _ in range(64):
-            step()
-        n += 64
-    dt = time.perf_counter() - t0
+    rate = _timed(step, 1, seconds, calls_per_check=64)
     e.close()
-    return n / dt
+    return rate
 
 
 def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJOCO_ENV),

@@ -30,7 +30,7 @@ def ray_cluster(tmp_path_factory):
 def _tiny(**kw) -> RunConfig:
     base = dict(env="pendulum", features=("g",), estimator="mlp-narrow", deletion="random", alpha=0.8, rounds=2,
                 samples_per_round=2000, seed=0, actors=2, envs_per_actor=4, eval_contexts_per_set=4,
-                max_epochs=3)
+                train_steps=30, deployment_steps=400)
     base.update(kw)
     return RunConfig(**base)
 
@@ -98,8 +98,8 @@ def test_stale_and_uniform_compositions(ray_cluster, tmp_path) -> None:
 
 def test_pendulum_estimator_learns_and_beats_the_default_context(ray_cluster, tmp_path) -> None:
     """Validation error well below predict-the-mean; robustness gap below the non-adaptive baseline."""
-    res = Run(_tiny(rounds=3, samples_per_round=6000, max_epochs=0, eval_contexts_per_set=20),
-              tmp_path).execute()
+    res = Run(_tiny(rounds=3, samples_per_round=6000, train_protocol="early-stopping", train_steps=None,
+                    eval_contexts_per_set=20), tmp_path).execute()
     last = res["rounds"][-1]
     assert last["val_loss"] is not None and last["val_loss"] < 0.7 * last["val_loss_predict_mean"], last
     assert res["robustness_gap"]["mean"] < res["baseline"]["robustness_gap"]["mean"], (

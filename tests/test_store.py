@@ -275,7 +275,7 @@ def test_stale_deletes_exactly_the_oldest(client, run_id):
     assert r2_deleted != sorted(t.id for t in make_round(run_id, 2, 100))[:25]
 
 
-def test_uniform_never_deletes_and_trains_on_a_fresh_fraction(client, run_id):
+def test_uniform_never_deletes_and_trains_on_a_fresh_matched_sample(client, run_id):
     s = new_store(client, run_id, seed=5)
     s.add(make_round(run_id, 1, 101))
     rep = s.end_round(1, Deletion.uniform(0.3))
@@ -284,11 +284,32 @@ def test_uniform_never_deletes_and_trains_on_a_fresh_fraction(client, run_id):
     assert s.end_round(2, Deletion.uniform(0.3)).deleted == 0 and s.count() == 200
     t2 = [t.id for t in s.training_set(2, Deletion.uniform(0.3))]
     t3 = [t.id for t in s.training_set(3, Deletion.uniform(0.3))]
-    assert len(t2) == len(t3) == 200 - 140
-    assert t2 != t3 and len(set(t2)) == 60
+    # as many as random(0.3) would hold: round 2 trains on 99 + (101 - 71) = 129; round 3 (nothing
+    # new collected) on 129 - 90 = 39
+    assert len(t2) == 129 and len(t3) == 39
+    assert len(set(t2)) == 129 and not set(t3) <= set(t2[:39])
     assert [t.id for t in s.training_set(2, Deletion.uniform(0.3))] == t2  # reproducible
     assert len(s.training_set(2, Deletion.none())) == 200 and len(s.training_set(2, Deletion.random(0.5))) == 200
     assert s.end_round(3, Deletion.none()).deleted == 0 and s.count() == 200
+
+
+@pytest.mark.parametrize("alpha", [0.5, 0.8])
+def test_uniform_trains_on_as_many_trajectories_as_random(client, alpha):
+    """Item 2 of the fair protocol: at every round, uniform's and random's trained counts differ by <= 1."""
+    sizes = [97, 100, 103, 88, 120, 100]  # uneven rounds, as early episode ends make them
+    u, r = f"match-u-{uuid.uuid4().hex[:8]}", f"match-r-{uuid.uuid4().hex[:8]}"
+    ru, rr = new_store(client, u, seed=3), new_store(client, r, seed=3)
+    for i, n in enumerate(sizes, start=1):
+        ru.add(make_round(u, i, n))
+        rr.add(make_round(r, i, n))
+        nu = len(ru.training_set(i, Deletion.uniform(alpha)))
+        nr = len(rr.training_set(i, Deletion.random(alpha)))
+        assert abs(nu - nr) <= 1, (i, nu, nr)
+        expected = sum(alpha ** (i - r) * sizes[r - 1] for r in range(1, i + 1))
+        assert abs(nu - expected) <= 0.5 / (1 - alpha) + 1e-9  # within rounding of the expectation
+        ru.end_round(i, Deletion.uniform(alpha))
+        rr.end_round(i, Deletion.random(alpha))
+    assert ru.count() == sum(sizes)  # uniform itself deleted nothing
 
 
 def test_same_seed_same_survivors(client):

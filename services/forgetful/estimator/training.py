@@ -1,9 +1,22 @@
-"""One round of estimator training: split, minibatch SGD with early stopping, best-by-validation kept.
+"""One round of estimator training under a declared protocol, and the loss of an estimator on data.
 
 Plain PyTorch; no Ray and no Redis here (the learner feeds it trajectories from the store).
 Targets are normalised contexts (value / feature norm). Padded steps of recurrent batches carry
 zero weight in the loss. The model is warm-started by the caller (it passes the same module every
 round); the optimiser is created anew each round, as in the reference implementation.
+
+Two ways to spend a round's training (:class:`TrainConfig` ``steps``):
+
+- a fixed number of gradient steps (``steps > 0``): minibatches are cut from reshuffled passes
+  over the training set (consecutive permutations joined, so every step has a full batch), and
+  the final weights are kept. The amount of training is then the same whatever the store holds,
+  which is what a comparison across alphas and deletion strategies needs.
+- epochs with early stopping (``steps == 0``): passes over the training split until the
+  validation loss stops improving; the weights of the best epoch are kept (the round's starting
+  weights do not compete: a round always ends on weights it trained).
+
+The protocols of a run (``fixed-steps``, ``authors``, ``early-stopping``) are built from these by
+:meth:`TrainConfig.for_run`.
 """
 
 from __future__ import annotations
@@ -17,7 +30,17 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..errors import ForgetfulError
 from .features import HistoryLayout, trajectory_features
+
+#: Training protocols of a run (``RunConfig.train_protocol``).
+PROTOCOLS = ("fixed-steps", "authors", "early-stopping")
+#: Default gradient steps per round under ``fixed-steps``: the authors' MLP protocol (200
+#: iterations of batch 64) for the MLPs; for LSTM/GRU what the authors' early stopping typically
+#: ran (20 to 50 epochs of about 40 batches of 2 trajectories: 800-2,000 steps).
+DEFAULT_STEPS = {"mlp": 200, "recurrent": 1000}
+#: Minibatch size per protocol family: windows for MLPs, trajectories for recurrent models.
+PROTOCOL_BATCH = {"mlp": 64, "recurrent": 2}
 
 
 @dataclass(frozen=True)
@@ -27,28 +50,81 @@ class TrainConfig:
     Attributes:
         lr: Adam learning rate.
         batch_size: windows per minibatch for MLPs; trajectories per minibatch for recurrent models.
-        max_epochs: upper bound on passes over the training split.
-        min_epochs: epochs always run before early stopping may end the round.
-        patience: epochs without a new best validation loss before stopping.
+        steps: gradient steps per round; 0 means epochs with early stopping instead.
+        max_epochs: upper bound on passes over the training split (epochs only).
+        min_epochs: epochs always run before early stopping may end the round (epochs only).
+        patience: epochs without a new best validation loss before stopping (epochs only).
         val_fraction: share of trajectories held out for validation (chosen by a hash of the run
             seed and the trajectory id, so a trajectory stays on its side of the split across rounds).
+        val_scope: which trajectories the split draws from: ``all`` stored ones, or only the
+            ``new`` ones of the round being trained (the authors' recurrent protocol).
+        protocol: the run protocol these settings implement (recorded, not interpreted here).
         seed: seeds the minibatch order.
     """
 
     lr: float = 1e-3
     batch_size: int = 64
+    steps: int = 0
     max_epochs: int = 10
     min_epochs: int = 2
     patience: int = 3
     val_fraction: float = 0.2
+    val_scope: str = "all"
+    protocol: str = "early-stopping"
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.val_scope not in ("all", "new"):
+            raise ForgetfulError(f"val_scope {self.val_scope!r} must be 'all' or 'new'")
+        if self.steps < 0:
+            raise ForgetfulError(f"train steps {self.steps!r} must be a positive integer")
 
     @staticmethod
     def for_arch(arch: str, **overrides) -> "TrainConfig":
+        """The ``early-stopping`` protocol's settings for ``arch``, with ``overrides``."""
         base = (dict(batch_size=4, max_epochs=20, min_epochs=5, patience=3) if arch in ("lstm", "gru")
                 else dict(batch_size=64, max_epochs=10, min_epochs=2, patience=3))
         base.update(overrides)
         return TrainConfig(**base)
+
+    @staticmethod
+    def for_run(protocol: str, arch: str, steps: int | None = None, max_epochs: int | None = None,
+                seed: int = 0) -> "TrainConfig":
+        """The settings of ``protocol`` for estimator ``arch``.
+
+        ``fixed-steps``: ``steps`` (default :data:`DEFAULT_STEPS`) gradient steps of
+        :data:`PROTOCOL_BATCH`, no validation split. ``authors``: MLP 200 steps of batch 64, no
+        split; recurrent batches of 2 trajectories, up to 50 epochs, early stopping with patience 3
+        only after epoch 20, validation on 20% of each round's new trajectories. ``early-stopping``:
+        :meth:`for_arch` (``max_epochs`` may override its cap). ``steps`` is only for fixed-steps and
+        ``max_epochs`` only for early-stopping: giving either elsewhere is an error.
+        """
+        if protocol not in PROTOCOLS:
+            raise ForgetfulError(f"train protocol {protocol!r} is unknown; valid: {', '.join(PROTOCOLS)}")
+        family = "recurrent" if arch in ("lstm", "gru") else "mlp"
+        if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps <= 0):
+            raise ForgetfulError(f"train-steps={steps!r} must be a positive integer")
+        if steps is not None and protocol != "fixed-steps":
+            raise ForgetfulError(f"train-steps={steps} applies to --train-protocol fixed-steps only, "
+                                 f"not {protocol!r}")
+        if max_epochs and protocol != "early-stopping":
+            raise ForgetfulError(f"max-epochs={max_epochs} applies to --train-protocol early-stopping only, "
+                                 f"not {protocol!r}")
+        if protocol == "fixed-steps":
+            return TrainConfig(batch_size=PROTOCOL_BATCH[family], steps=steps or DEFAULT_STEPS[family],
+                               val_fraction=0.0, protocol=protocol, seed=seed)
+        if protocol == "authors":
+            if family == "mlp":
+                return TrainConfig(batch_size=64, steps=200, val_fraction=0.0, protocol=protocol, seed=seed)
+            return TrainConfig(batch_size=2, max_epochs=50, min_epochs=20, patience=3, val_fraction=0.2,
+                               val_scope="new", protocol=protocol, seed=seed)
+        return TrainConfig.for_arch(arch, seed=seed, **({"max_epochs": max_epochs} if max_epochs else {}))
+
+    def validation_side(self, traj_id: str, origin_round: int, round_: int, seed: int) -> bool:
+        """Whether a stored trajectory is held out for validation in ``round_``."""
+        if self.val_scope == "new" and origin_round != round_:
+            return False
+        return is_validation(traj_id, seed, self.val_fraction)
 
 
 @dataclass
@@ -58,11 +134,12 @@ class TrainReport:
     train_loss: float
     val_loss: float | None
     val_loss_predict_mean: float | None
-    epochs: int
+    epochs: int | None
     train_samples: int
     val_samples: int
     samples_processed: int
     seconds: float
+    gradient_steps: int = 0
     history: list[dict] = field(default_factory=list)
 
     @property
@@ -108,12 +185,55 @@ def _pad(examples: Sequence[Example]) -> tuple[torch.Tensor, torch.Tensor, torch
     return torch.from_numpy(x), torch.from_numpy(y), torch.from_numpy(m)
 
 
+def loss_on(model: nn.Module, recurrent: bool, examples: Sequence[Example], chunk: int = 8192) -> float | None:
+    """Mean squared error of ``model`` on ``examples``: over every step (window) and feature.
+
+    The same definition as the training loss: an MLP scores each window, a recurrent model each
+    step of a trajectory run from a zero state. None for no examples.
+    """
+    examples = [e for e in examples if len(e.x)]
+    if not examples:
+        return None
+    was_training = model.training
+    model.eval()
+    tot, cnt = 0.0, 0
+    with torch.no_grad():
+        if recurrent:
+            for i in range(0, len(examples), 64):
+                x, y, m = _pad(examples[i:i + 64])
+                se = ((model(x) - y[:, None, :]) ** 2).mean(-1)
+                tot += float((se.double() * m).sum())
+                cnt += int(m.sum())
+        else:
+            X, Y = _stack_windows(examples)
+            for i in range(0, X.shape[0], chunk):
+                se = ((model(X[i:i + chunk]) - Y[i:i + chunk]) ** 2).mean(-1)
+                tot += float(se.double().sum())
+                cnt += int(se.shape[0])
+    model.train(was_training)
+    return tot / cnt
+
+
+def step_batches(n: int, batch_size: int, steps: int, gen: torch.Generator) -> torch.Tensor:
+    """``(steps, batch)`` indices into ``n`` items: consecutive seeded permutations, cut in order.
+
+    Every item is used once per pass; a batch that straddles two passes takes the end of one and
+    the start of the next, so every step has exactly ``batch_size`` items (with fewer items than
+    a batch, items repeat within it).
+    """
+    need = steps * batch_size
+    perms = [torch.randperm(n, generator=gen) for _ in range(-(-need // n))]
+    return torch.cat(perms)[:need].view(steps, batch_size)
+
+
 def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val: Sequence[Example],
                 cfg: TrainConfig, round_seed: int,
                 on_epoch: Callable[[int, nn.Module, float, float | None], None] | None = None) -> TrainReport:
-    """Train ``model`` in place on ``train``; keep the weights with the best validation loss.
+    """Train ``model`` in place on ``train`` as ``cfg`` says (fixed steps, or epochs with early stopping).
 
-    With no validation examples, the final weights are kept and ``val_loss`` is None.
+    With early stopping the weights of the best validation epoch are kept; with no validation
+    examples (or fixed steps) the final weights are kept and ``val_loss`` is the final weights'
+    loss on ``val`` (None when it is empty).
     """
     t0 = time.perf_counter()
     gen = torch.Generator().manual_seed(int(round_seed) & 0x7FFFFFFF)
@@ -124,30 +244,8 @@ def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val
         raise ValueError("no training data: the store holds no trajectory on the training side of the split")
     n_train = sum(len(e.x) for e in train)
     n_val = sum(len(e.x) for e in val)
-
-    if recurrent:
-        val_batches = [_pad(val[i:i + 64]) for i in range(0, len(val), 64)]
-    else:
+    if not recurrent:
         X, Y = _stack_windows(train)
-        val_xy = _stack_windows(val) if val else None
-
-    def val_loss() -> float | None:
-        if not val:
-            return None
-        model.eval()
-        with torch.no_grad():
-            if recurrent:
-                tot, cnt = 0.0, 0.0
-                for x, y, m in val_batches:
-                    se = ((model(x) - y[:, None, :]) ** 2).mean(-1)
-                    tot += float((se * m).sum())
-                    cnt += float(m.sum())
-                out = tot / cnt
-            else:
-                vx, vy = val_xy
-                out = float(((model(vx) - vy) ** 2).mean())
-        model.train()
-        return out
 
     # predict-the-mean reference on the validation split (window-weighted)
     mean_ref = None
@@ -156,46 +254,55 @@ def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val
         vy_np = np.concatenate([np.broadcast_to(e.y, (len(e.x), e.y.shape[0])) for e in val])
         mean_ref = float(((vy_np - ty.mean(0)) ** 2).mean())
 
-    best = val_loss()
-    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    def step(idx: torch.Tensor) -> tuple[float, int]:
+        if recurrent:
+            x, y, m = _pad([train[j] for j in idx.tolist()])
+            se = ((model(x) - y[:, None, :]) ** 2).mean(-1)
+            loss = (se * m).sum() / m.sum()
+            w = int(m.sum())
+        else:
+            loss = nn.functional.mse_loss(model(X[idx]), Y[idx])
+            w = len(idx)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return loss.item() * w, w
+
+    model.train()
+    history: list[dict] = []
+    n_items = len(train) if recurrent else X.shape[0]
+    if cfg.steps > 0:
+        tot, cnt = 0.0, 0
+        for idx in step_batches(n_items, cfg.batch_size, cfg.steps, gen):
+            a, w = step(idx)
+            tot, cnt = tot + a, cnt + w
+        train_loss = tot / max(cnt, 1)
+        vl = loss_on(model, recurrent, val)
+        return TrainReport(train_loss=train_loss, val_loss=vl, val_loss_predict_mean=mean_ref, epochs=None,
+                           train_samples=n_train, val_samples=n_val, samples_processed=cnt,
+                           seconds=time.perf_counter() - t0, gradient_steps=cfg.steps, history=history)
+
+    best: float | None = None
+    best_state = None
     bad_epochs = 0
     processed = 0
-    history: list[dict] = []
+    steps_taken = 0
     train_loss = float("nan")
-    model.train()
     epoch = 0
     for epoch in range(1, cfg.max_epochs + 1):
         tot, cnt = 0.0, 0
-        if recurrent:
-            order = torch.randperm(len(train), generator=gen).tolist()
-            for i in range(0, len(order), cfg.batch_size):
-                x, y, m = _pad([train[j] for j in order[i:i + cfg.batch_size]])
-                se = ((model(x) - y[:, None, :]) ** 2).mean(-1)
-                loss = (se * m).sum() / m.sum()
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                w = int(m.sum())
-                tot += loss.item() * w
-                cnt += w
-        else:
-            perm = torch.randperm(X.shape[0], generator=gen)
-            for i in range(0, X.shape[0], cfg.batch_size):
-                idx = perm[i:i + cfg.batch_size]
-                loss = nn.functional.mse_loss(model(X[idx]), Y[idx])
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                tot += loss.item() * len(idx)
-                cnt += len(idx)
+        perm = torch.randperm(n_items, generator=gen)
+        for i in range(0, n_items, cfg.batch_size):
+            a, w = step(perm[i:i + cfg.batch_size])
+            tot, cnt = tot + a, cnt + w
+            steps_taken += 1
         processed += cnt
         train_loss = tot / max(cnt, 1)
-        vl = val_loss()
+        vl = loss_on(model, recurrent, val)
         history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": vl})
         if on_epoch is not None:
             on_epoch(epoch, model, train_loss, vl)
         if vl is None:
-            best_state = None
             continue
         if best is None or vl < best:
             best, bad_epochs = vl, 0
@@ -208,4 +315,4 @@ def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val
         model.load_state_dict(best_state)
     return TrainReport(train_loss=train_loss, val_loss=best, val_loss_predict_mean=mean_ref, epochs=epoch,
                        train_samples=n_train, val_samples=n_val, samples_processed=processed,
-                       seconds=time.perf_counter() - t0, history=history)
+                       seconds=time.perf_counter() - t0, gradient_steps=steps_taken, history=history)

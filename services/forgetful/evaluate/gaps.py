@@ -7,6 +7,12 @@ worse (positive) or better (negative) than the true context, even where every re
 the mean gap is the mean. Over sets we report the mean and the *population* standard deviation
 (``ddof = 0``: the sets are the whole population measured, not a sample of a larger one).
 A J* of exactly 0 makes the shortfall undefined: it is an error, never silently skipped.
+
+Where J* comes near 0 that relative shortfall measures the denominator rather than the estimator,
+so beside it :func:`normalised_gap` divides by what the true context gains over random actions,
+``J*(c) - J_random(c)``: the share of that gain which the estimator loses (0 as good as the true
+context, 1 no better than random actions). A context where J* does not beat random actions has no
+gain to lose and is an error there.
 """
 
 from __future__ import annotations
@@ -38,4 +44,19 @@ def robustness_gap(j_star, j_pi) -> dict:
 def mean_gap(j_star, j_pi) -> dict:
     """``{"mean", "std", "per_set"}``: per set the mean shortfall over contexts; mean and population std over sets."""
     per = _shortfall(j_star, j_pi).mean(axis=1)
+    return {"mean": float(per.mean()), "std": float(per.std(ddof=0)), "per_set": [float(x) for x in per]}
+
+
+def normalised_gap(j_star, j_pi, j_random) -> dict:
+    """``{"mean", "std", "per_set"}``: per set max_c (J* - J_pi) / (J* - J_random); mean and population std."""
+    js, jp, jr = (np.atleast_2d(np.asarray(a, dtype=np.float64)) for a in (j_star, j_pi, j_random))
+    if not js.shape == jp.shape == jr.shape or js.size == 0:
+        raise ForgetfulError(f"J* {js.shape}, J_pi {jp.shape} and J_random {jr.shape} must have one non-empty "
+                             f"(sets, contexts) shape")
+    gain = js - jr
+    if np.any(gain <= 0):
+        s, c = np.argwhere(gain <= 0)[0]
+        raise ForgetfulError(f"J*(c) {js[s, c]:g} does not beat random actions ({jr[s, c]:g}) for set {s}, "
+                             f"context {c}: the normalised gap is undefined there")
+    per = ((js - jp) / gain).max(axis=1)
     return {"mean": float(per.mean()), "std": float(per.std(ddof=0)), "per_set": [float(x) for x in per]}

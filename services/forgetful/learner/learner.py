@@ -17,7 +17,7 @@ import torch
 from ..envs import get_spec, normalise
 from ..estimator.models import build
 from ..estimator.table import WeightsTable
-from ..estimator.training import Example, TrainConfig, is_validation, make_example, train_round
+from ..estimator.training import Example, TrainConfig, loss_on, make_example, train_round
 from ..estimator.weights import EstimatorIdentity, load_weights, serialise
 from ..store import Deletion, TrajectoryStore, connect
 
@@ -29,7 +29,8 @@ class LearnerConfig:
     Attributes:
         run_id: run whose store it reads and whose weights it publishes.
         seed: run seed (validation split, minibatch order).
-        deletion: the deletion strategy (uniform trains on a fresh alpha fraction each round).
+        deletion: the deletion strategy (uniform trains on a fresh sample each round, matched in
+            size to random deletion).
         train: per-round training settings.
         threads: torch intra-op threads.
     """
@@ -66,22 +67,41 @@ class Learner:
             self._cache[t.id] = ex
         return ex
 
+    def _examples(self, trajs) -> list[Example]:
+        return [self._example(t) for t in trajs]
+
     def train(self, round_: int) -> dict:
-        """Train on the store's current contents for ``round_`` and publish weights ``round_``."""
+        """Train on the store's current contents for ``round_`` and publish weights ``round_``.
+
+        Besides the training figures the report carries two measurements of the mechanism the
+        deletion is meant to act on: ``deployment_loss_prev``, the loss of the weights this round
+        starts from (version ``round_ - 1``) on the trajectories collected with them in this round,
+        scored before any training on them; and ``loss_by_origin_round``, the trained weights'
+        loss on what survives of each origin round.
+        """
         t0 = time.perf_counter()
         if round_ <= self.version:
             # Already trained and published (a retried call after a restart): report, do not redo.
             return {"round": round_, "weights_version": self.version, "skipped": True}
         by_round = self.store.count_by_round()
-        trajs = self.store.training_set(round_, self.cfg.deletion)
-        live = {t.id for t in trajs}
+        stored = self.store.read()
+        trajs = (self.store.training_set(round_, self.cfg.deletion) if self.cfg.deletion.name == "uniform"
+                 else stored)
+        live = {t.id for t in stored}
         self._cache = {k: v for k, v in self._cache.items() if k in live}
+        recurrent = self.ident.spec.recurrent
+        fresh = [t for t in stored if t.round == round_]
+        deployment_prev = loss_on(self.model, recurrent, self._examples(fresh)) if round_ > 1 else None
         train, val = [], []
         for t in trajs:
-            (val if is_validation(t.id, self.cfg.seed, self.cfg.train.val_fraction) else train).append(self._example(t))
+            held = self.cfg.train.validation_side(t.id, t.round, round_, self.cfg.seed)
+            (val if held else train).append(self._example(t))
         read_s = time.perf_counter() - t0
-        rep = train_round(self.model, self.ident.spec.recurrent, train, val, self.cfg.train,
+        rep = train_round(self.model, recurrent, train, val, self.cfg.train,
                           round_seed=self.cfg.seed * 1000 + round_)
+        by_origin = {}
+        for r in sorted({t.round for t in stored}):
+            by_origin[int(r)] = loss_on(self.model, recurrent, self._examples([t for t in stored if t.round == r]))
         t1 = time.perf_counter()
         manifest, blob = serialise(self.model, self.ident, version=round_, round_=round_,
                                    train_loss=rep.train_loss, val_loss=rep.val_loss)
@@ -94,10 +114,25 @@ class Learner:
             "trained_trajectories": len(trajs), "train_samples": rep.train_samples,
             "val_samples": rep.val_samples, "train_loss": rep.train_loss, "val_loss": rep.val_loss,
             "val_loss_predict_mean": rep.val_loss_predict_mean, "epochs": rep.epochs,
+            "gradient_steps": rep.gradient_steps, "deployment_loss_prev": deployment_prev,
+            "loss_by_origin_round": by_origin,
             "samples_per_second": rep.samples_per_second, "train_seconds": rep.seconds,
             "read_seconds": read_s, "publish_seconds": time.perf_counter() - t1,
             "corrupt_skipped": int(self.store.skipped_corrupt),
         }
+
+    def score(self, version: int, trajectories) -> float | None:
+        """The loss of weights ``version`` (the latest this learner holds) on ``trajectories``.
+
+        Used for the last round's deployment loss, on a fresh collection that is never stored.
+        """
+        if version != self.version:
+            raise ValueError(f"score asked for weights version {version}, the learner holds {self.version}")
+        ex = []
+        for t in trajectories:
+            target = normalise(self.env_spec, self.ident.features, t.context[None, :])[0]
+            ex.append(make_example(self.ident.layout, t.observations, t.actions, target))
+        return loss_on(self.model, self.ident.spec.recurrent, ex)
 
     def close(self) -> None:
         self.client.close()

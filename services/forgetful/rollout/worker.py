@@ -87,6 +87,8 @@ class CollectReport:
     new_trajectories: int
     seconds: float
     ids: list[str] = field(default_factory=list)
+    kept: list = field(default_factory=list)
+    """The trajectories themselves, for a collection that is not stored (``store=False``)."""
 
     @property
     def env_steps_per_second(self) -> float:
@@ -155,10 +157,12 @@ class RolloutWorker:
         return self.version
 
     # -- collection ------------------------------------------------------------------------------
-    def collect(self, round_: int, budget: int) -> CollectReport:
+    def collect(self, round_: int, budget: int, store: bool = True) -> CollectReport:
         """Collect exactly ``budget`` steps for ``round_`` in whole trajectories into the store.
 
         Round 1 acts with the true context; round i > 1 with the estimator of version i - 1.
+        With ``store=False`` nothing is written: the trajectories come back in the report's
+        ``kept`` (the deployment collection after the last round, which no round trains on).
         """
         t0 = time.perf_counter()
         cfg = self.cfg
@@ -232,6 +236,8 @@ class RolloutWorker:
                 context_estimates=est_buf[i, :T].copy())
             pending.append(traj)
             ids.append(traj.id)
+            if not store:
+                return
             if len(pending) >= cfg.write_batch:
                 new += self.store.add(pending)
                 pending.clear()
@@ -267,11 +273,11 @@ class RolloutWorker:
                 finish(int(i), bool(term[i]))
             if done.any():
                 start(done)
-        if pending:
+        if pending and store:
             new += self.store.add(pending)
         return CollectReport(actor=cfg.actor, round=round_, weights_version=0 if use_true else self.version,
                              trajectories=len(ids), steps=steps_total, new_trajectories=new,
-                             seconds=time.perf_counter() - t0, ids=ids)
+                             seconds=time.perf_counter() - t0, ids=ids, kept=[] if store else pending)
 
     def evaluate_estimator(self, version: int, contexts: np.ndarray, seed_ids: np.ndarray, episodes: int,
                            seed: int, max_steps: int | None = None) -> np.ndarray:

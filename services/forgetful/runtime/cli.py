@@ -6,6 +6,7 @@ import json
 import os
 import signal
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -27,7 +28,15 @@ def run_cmd(
     history: int = typer.Option(4, help="k: past state-action pairs the estimator reads."),
     eval_episodes: int = typer.Option(10, help="Deterministic episodes per evaluation context."),
     eval_contexts: int = typer.Option(0, help="Evaluation contexts per set (0 = all)."),
-    max_epochs: int = typer.Option(0, help="Cap on training epochs per round (0 = architecture default)."),
+    train_protocol: str = typer.Option("fixed-steps", help="How each round trains the estimator: fixed-steps (the "
+                                       "same gradient steps every round, whatever alpha or strategy), authors (the "
+                                       "reference implementation's protocol) or early-stopping."),
+    train_steps: Optional[int] = typer.Option(None, help="Gradient steps per round under fixed-steps (default "
+                                              "200 for MLPs, 1000 for LSTM/GRU)."),
+    max_epochs: int = typer.Option(0, help="Cap on training epochs per round under early-stopping (0 = "
+                                   "architecture default)."),
+    deployment_steps: int = typer.Option(2000, help="Steps of the fresh collection with the final estimator that "
+                                         "scores its deployment loss (never stored or trained on)."),
     redis: str = typer.Option("", help="Redis URL (default: $FORGETFUL_REDIS_URL or an embedded server)."),
     ray_address: str = typer.Option("", help="Ray cluster address (default: $RAY_ADDRESS or a local cluster)."),
     metrics_port: int = typer.Option(-1, help="Serve Prometheus metrics on this port (0: any free port)."),
@@ -70,9 +79,11 @@ def run_cmd(
                         estimator=estimator, deletion=deletion, alpha=alpha, rounds=rounds,
                         samples_per_round=samples_per_round, seed=seed, policy=policy, actors=actors,
                         envs_per_actor=envs_per_actor, history=history, eval_episodes=eval_episodes,
-                        eval_contexts_per_set=eval_contexts, max_epochs=max_epochs, redis=redis,
+                        eval_contexts_per_set=eval_contexts, train_protocol=train_protocol,
+                        train_steps=train_steps, max_epochs=max_epochs, deployment_steps=deployment_steps,
+                        redis=redis,
                         ray_address=ray_address, metrics_port=metrics_port, run_id=run_id)
-        job = Run(cfg, out, progress)
+        job = Run(cfg.validated(), out, progress)
     # SIGTERM (docker stop, kill, a scheduler) stops the run like Ctrl-C: the current phase is
     # abandoned, actors and the local cluster are shut down, state.json keeps the completed rounds.
     previous = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)

@@ -6,10 +6,12 @@ import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
 
 from ..envs import get_spec
 from ..errors import ForgetfulError
 from ..estimator.models import ARCHITECTURES
+from ..estimator.training import PROTOCOLS, TrainConfig
 from ..store import STRATEGIES, Deletion
 
 
@@ -33,7 +35,18 @@ class RunConfig:
         eval_episodes: deterministic episodes per evaluation context (J* uses the same).
         eval_contexts_per_set: evaluation contexts used per set (0 = all of the artifact's sets).
         eval_seed: seed of the evaluation episodes (must match the artifact's J* to reuse it).
-        max_epochs: cap on estimator training epochs per round (0 = the architecture default).
+        train_protocol: how each round trains the estimator: ``fixed-steps`` (the same number of
+            gradient steps in every round, whatever alpha or strategy), ``authors`` (the reference
+            implementation's protocol) or ``early-stopping`` (epochs until the validation loss
+            stops improving: the amount of training then grows with the data kept).
+        train_steps: gradient steps per round under ``fixed-steps`` (None = 200 for MLPs, 1000 for
+            LSTM/GRU; see ``forgetful.estimator.training.DEFAULT_STEPS``).
+        max_epochs: cap on estimator training epochs per round under ``early-stopping`` (0 = the
+            architecture default).
+        deployment_steps: environment steps of the fresh collection with the final estimator that
+            scores its deployment loss (never stored or trained on).
+        policy_digest: digest of the policy artifact's manifest and weights, part of the run's
+            identity (filled in by :meth:`validated`; a resumed run whose policy changed is refused).
         redis: Redis URL; empty means an embedded private server.
         ray_address: Ray cluster address; empty means a local cluster.
         metrics_port: port of the Prometheus endpoint; -1 means none, 0 a free port.
@@ -55,7 +68,11 @@ class RunConfig:
     eval_episodes: int = 10
     eval_contexts_per_set: int = 0
     eval_seed: int = 0
+    train_protocol: str = "fixed-steps"
+    train_steps: int | None = None
     max_epochs: int = 0
+    deployment_steps: int = 2000
+    policy_digest: str = ""
     redis: str = ""
     ray_address: str = ""
     metrics_port: int = -1
@@ -71,7 +88,9 @@ class RunConfig:
             raise ForgetfulError(f"unknown deletion strategy {self.deletion!r}; valid: {', '.join(STRATEGIES)}")
         if not isinstance(self.alpha, (int, float)) or not math.isfinite(self.alpha) or not 0 < self.alpha <= 1:
             raise ForgetfulError(f"alpha={self.alpha!r} must be in (0, 1]")
-        for name in ("rounds", "samples_per_round", "actors", "envs_per_actor", "eval_episodes"):
+        if self.train_protocol not in PROTOCOLS:
+            raise ForgetfulError(f"unknown train protocol {self.train_protocol!r}; valid: {', '.join(PROTOCOLS)}")
+        for name in ("rounds", "samples_per_round", "actors", "envs_per_actor", "eval_episodes", "deployment_steps"):
             v = getattr(self, name)
             if not isinstance(v, int) or v <= 0:
                 raise ForgetfulError(f"{name.replace('_', '-')}={v!r} must be a positive integer")
@@ -81,10 +100,27 @@ class RunConfig:
                 raise ForgetfulError(f"{name.replace('_', '-')}={v!r} must be a non-negative integer")
         if self.samples_per_round < self.actors:
             raise ForgetfulError(f"samples-per-round={self.samples_per_round} is smaller than actors={self.actors}")
-        cfg = replace(self, features=feats, alpha=float(self.alpha))
+        tcfg = self.train_config()  # refuses train_steps / max_epochs that the protocol does not use
+        digest = policy_digest(self.policy_dir(feats))
+        if self.policy_digest and self.policy_digest != digest:
+            raise ForgetfulError(f"the policy {self.policy_dir(feats)} changed since this run started (digest "
+                                 f"{digest}, the run has {self.policy_digest}); rerun into a new --out")
+        cfg = replace(self, features=feats, alpha=float(self.alpha), policy_digest=digest,
+                      train_steps=tcfg.steps if self.train_protocol == "fixed-steps" else None)
         if not cfg.run_id:
             cfg = replace(cfg, run_id=cfg.derived_run_id())
         return cfg
+
+    def train_config(self) -> TrainConfig:
+        """The estimator's per-round training settings under :attr:`train_protocol`."""
+        return TrainConfig.for_run(self.train_protocol, self.estimator, self.train_steps,
+                                   self.max_epochs or None, seed=self.seed)
+
+    def policy_dir(self, features: tuple[str, ...] | None = None) -> Path:
+        """The policy artifact folder: ``policy``, or the shipped one for (env, features)."""
+        from ..policy import shipped_policy_dir
+
+        return Path(self.policy) if self.policy else shipped_policy_dir(self.env, features or self.features)
 
     @property
     def deletion_value(self) -> Deletion:
@@ -119,3 +155,19 @@ class RunConfig:
         if "features" in d:
             d["features"] = tuple(d["features"]) if not isinstance(d["features"], str) else d["features"]
         return cls(**d)
+
+
+def policy_digest(folder: Path) -> str:
+    """A digest of a policy artifact: its manifest and every weights file (16 hex digits).
+
+    A retrained policy changes it, so the runs of a sweep rerun after retraining are new runs.
+    """
+    folder = Path(folder)
+    files = sorted(p for p in folder.iterdir() if p.name == "manifest.json" or p.suffix == ".safetensors") \
+        if folder.is_dir() else []
+    if not any(p.name == "manifest.json" for p in files):
+        raise ForgetfulError(f"policy folder {folder} has no manifest.json (not a policy artifact)")
+    h = hashlib.sha256()
+    for p in files:
+        h.update(p.name.encode() + b"\0" + p.read_bytes())
+    return h.hexdigest()[:16]

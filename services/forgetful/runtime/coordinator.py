@@ -53,9 +53,9 @@ def package_versions() -> dict:
 
 
 def resolve_policy_dir(cfg: RunConfig) -> Path:
-    from ..policy import read_manifest, shipped_policy_dir
+    from ..policy import read_manifest
 
-    d = Path(cfg.policy) if cfg.policy else shipped_policy_dir(cfg.env, cfg.features)
+    d = cfg.policy_dir()
     m = read_manifest(d)
     if m.get("env") != cfg.env or tuple(m.get("features", ())) != tuple(cfg.features):
         raise ForgetfulError(f"policy folder {d} is for env {m.get('env')!r} features "
@@ -140,6 +140,9 @@ class Run:
             raise ForgetfulError(f"--resume {out}: no {STATE_FILE} there (nothing to resume)")
         state = json.loads(p.read_text())
         d = dict(state["config"])
+        # state.json written before training protocols were declared: those runs trained with
+        # early stopping (and named no policy digest; it is taken from the artifact now).
+        d.setdefault("train_protocol", "early-stopping")
         d.update({k: v for k, v in (overrides or {}).items() if v not in (None, "")})
         if "***" in str(d.get("redis", "")):
             raise ForgetfulError(f"--resume {out}: the run's Redis URL was saved without its password "
@@ -162,8 +165,6 @@ class Run:
         from ..estimator.table import WeightsTable
         from ..learner.learner import Learner, LearnerConfig
         from ..rollout.worker import RolloutWorker, WorkerConfig, estimator_identity, split_budget
-        from ..estimator.training import TrainConfig
-
         cfg = self.cfg
         self.out.mkdir(parents=True, exist_ok=True)
         policy_dir = resolve_policy_dir(cfg)
@@ -221,8 +222,7 @@ class Run:
                 signal.signal(signal.SIGTERM, _sigterm_interrupt)
                 stack.callback(signal.signal, signal.SIGTERM, before)
             ident = estimator_identity(cfg.run_id, cfg.env, cfg.features, cfg.estimator, cfg.history, policy)
-            tcfg = TrainConfig.for_arch(cfg.estimator, seed=cfg.seed,
-                                        **({"max_epochs": cfg.max_epochs} if cfg.max_epochs else {}))
+            tcfg = cfg.train_config()
             deletion = cfg.deletion_value
             # Ray restarts a dead actor (max_restarts) and re-sends its unfinished call
             # (max_task_retries); both are safe because collection is deterministic per (seed,
@@ -309,7 +309,10 @@ class Run:
                     "trained_trajectories": tr.get("trained_trajectories"),
                     "deleted_trajectories": dl.deleted, "train_loss": tr.get("train_loss"),
                     "val_loss": tr.get("val_loss"), "val_loss_predict_mean": tr.get("val_loss_predict_mean"),
-                    "epochs": tr.get("epochs"), "weights_version": r,
+                    "epochs": tr.get("epochs"), "gradient_steps": tr.get("gradient_steps"),
+                    "deployment_loss": None,
+                    "loss_by_origin_round": {str(k): v for k, v in tr.get("loss_by_origin_round", {}).items()},
+                    "weights_version": r,
                     "weights_versions_used": sorted({x.weights_version for x in reports}),
                     "seconds": time.perf_counter() - t0,
                     "phase_seconds": {"collect": tc, "train": tt - float(tr.get("publish_seconds", 0.0)),
@@ -319,9 +322,29 @@ class Run:
                     "corrupt_skipped": tr.get("corrupt_skipped", 0),
                     "faults": {**guard.round_faults, "restarted_actors": restarted},
                 }
+                # phi_{r-1} met this round's fresh data before training on it: its deployment loss
+                for e in self.state["rounds"]:
+                    if e["round"] == r - 1:
+                        e["deployment_loss"] = tr.get("deployment_loss_prev")
                 self.state["rounds"] = [e for e in self.state["rounds"] if e["round"] != r] + [entry]
                 self.state["completed_rounds"] = sorted(set(self.state["completed_rounds"]) | {r})
                 _write_json(self.out / STATE_FILE, self.state)
+
+            # -- deployment loss of the final estimator: a fresh collection nobody trains on ---------
+            self.progress(f"deployment: collect {cfg.deployment_steps} steps with the final estimator")
+            t_dep = time.perf_counter()
+            last = cfg.rounds
+            kept = guard.call(last, "deployment", lambda: [
+                t for x in ray.get([w.collect.remote(last + 1, s, False)
+                                    for w, s in zip(self.workers, split_budget(cfg.deployment_steps, cfg.actors))])
+                for t in x.kept])
+            dep = guard.call(last, "deployment", lambda: ray.get(self.learner.score.remote(last, kept)))
+            for e in self.state["rounds"]:
+                if e["round"] == last:
+                    e["deployment_loss"] = dep
+            self.state["deployment"] = {"steps": sum(t.steps for t in kept), "trajectories": len(kept),
+                                        "seconds": time.perf_counter() - t_dep}
+            _write_json(self.out / STATE_FILE, self.state)
 
             # -- evaluation with the final estimator ----------------------------------------------
             self.progress("evaluate")
@@ -345,9 +368,11 @@ class Run:
         result = {
             "config": _public_config(self.cfg),
             "run_id": cfg.run_id,
-            "policy": {"dir": str(policy_dir), "algo": policy.manifest.get("algo")},
+            "policy": {"dir": str(policy_dir), "algo": policy.manifest.get("algorithm"),
+                       "digest": cfg.policy_digest},
             "robustness_gap": evaluation["robustness_gap"],
             "mean_gap": evaluation["mean_gap"],
+            "normalised_gap": evaluation["normalised_gap"],
             "baseline": evaluation["baseline"],
             "eval": evaluation["eval"],
             "eval_protocol": evaluation["protocol"],
@@ -362,6 +387,7 @@ class Run:
                 "collect": total_collect_s, "train": train_s,
                 "publish": sum(e["phase_seconds"]["publish"] for e in rounds),
                 "delete": sum(e["phase_seconds"]["delete"] for e in rounds), "evaluate": te,
+                "deployment": self.state["deployment"]["seconds"],
             },
             "seconds": time.perf_counter() - t_start,
             "versions": package_versions(),
@@ -685,7 +711,8 @@ def evaluate_run(policy, cfg: RunConfig, table, ident, j_pi_fn=None) -> dict:
     from ..estimator.models import build
     from ..estimator.online import EstimatorProvider
     from ..estimator.weights import load_weights
-    from ..evaluate import default_baseline, mean_gap, robustness_gap, true_returns, evaluate_returns
+    from ..evaluate import (default_baseline, evaluate_returns, mean_gap, normalised_gap, random_returns,
+                            robustness_gap, true_returns)
 
     model = build(ident.spec)
     manifest, blob = table.get(cfg.rounds)
@@ -701,26 +728,33 @@ def evaluate_run(policy, cfg: RunConfig, table, ident, j_pi_fn=None) -> dict:
                                     cfg.eval_episodes, cfg.eval_seed, max_steps=max_steps, seed_ids=seed_ids)
     all_rows = np.concatenate([s.values[:m] for s in sets])
     all_pi = j_pi_fn(all_rows, np.tile(np.arange(m), len(sets))).reshape(len(sets), m)
-    js, jp, jd, ctxs = [], [], [], []
+    js, jp, jd, jr, ctxs = [], [], [], [], []
     for si, s in enumerate(sets):
         raw = s.values[:m]
         if same:
             j_star = np.asarray(data["j_star"][si][:m], dtype=np.float64)
             j_def = (np.asarray(data["j_default"][si][:m], dtype=np.float64) if "j_default" in data
                      else default_baseline(policy, raw, cfg.eval_episodes, cfg.eval_seed, max_steps=max_steps))
+            j_rnd = (np.asarray(data["j_random"][si][:m], dtype=np.float64) if "j_random" in data
+                     else random_returns(policy.env, policy.features, raw, cfg.eval_episodes, cfg.eval_seed,
+                                    max_steps=max_steps))
         else:
             j_star = true_returns(policy, raw, cfg.eval_episodes, cfg.eval_seed, max_steps=max_steps)
             j_def = default_baseline(policy, raw, cfg.eval_episodes, cfg.eval_seed, max_steps=max_steps)
+            j_rnd = random_returns(policy.env, policy.features, raw, cfg.eval_episodes, cfg.eval_seed,
+                                   max_steps=max_steps)
         j_pi = all_pi[si]
-        js.append(j_star), jp.append(j_pi), jd.append(j_def), ctxs.append(raw)
-    JS, JP, JD = np.stack(js), np.stack(jp), np.stack(jd)
+        js.append(j_star), jp.append(j_pi), jd.append(j_def), jr.append(j_rnd), ctxs.append(raw)
+    JS, JP, JD, JR = np.stack(js), np.stack(jp), np.stack(jd), np.stack(jr)
     feats = tuple(policy.features)
     ev = [{"set": si, "context": dict(zip(feats, map(float, ctxs[si][i]))), "j_star": float(JS[si, i]),
-           "j_pi": float(JP[si, i]), "j_default": float(JD[si, i])}
+           "j_pi": float(JP[si, i]), "j_default": float(JD[si, i]), "j_random": float(JR[si, i])}
           for si in range(len(sets)) for i in range(m)]
     return {
         "robustness_gap": robustness_gap(JS, JP), "mean_gap": mean_gap(JS, JP),
-        "baseline": {"robustness_gap": robustness_gap(JS, JD), "mean_gap": mean_gap(JS, JD)},
+        "normalised_gap": normalised_gap(JS, JP, JR),
+        "baseline": {"robustness_gap": robustness_gap(JS, JD), "mean_gap": mean_gap(JS, JD),
+                     "normalised_gap": normalised_gap(JS, JD, JR)},
         "eval": ev,
         "protocol": {"sets": len(sets), "contexts_per_set": m, "episodes": cfg.eval_episodes,
                      "seed": cfg.eval_seed, "j_star_from_artifact": same, "max_steps": max_steps},

@@ -12,7 +12,10 @@ is a pure function of (the set of stored ids with their origin rounds, run seed,
 - ``stale``: the k oldest by origin round; within the one origin round that is only partly deleted,
   the positions are drawn as for random (a fixed tie-break such as "lowest id first" would always
   delete actor 0's episodes first);
-- ``uniform`` and ``none`` delete nothing (uniform instead trains on a fresh random keep-fraction).
+- ``uniform`` and ``none`` delete nothing. Uniform instead trains, each round, on a fresh seeded
+  uniform sample over everything ever collected, of exactly as many trajectories as random
+  deletion at the same alpha would hold at that round (:func:`matched_count`), so that the two
+  are compared at equal amounts of data.
 
 The random numbers come from xorshift128 seeded with 128 bits of SHA-256 of (seed, round, strategy),
 implemented identically here and in Lua (Redis ships LuaBitOp), so the Python function
@@ -77,7 +80,8 @@ class Deletion:
 
     @classmethod
     def uniform(cls, alpha: float) -> "Deletion":
-        """Nothing is deleted; each round trains on a fresh seeded random alpha fraction."""
+        """Nothing is deleted; each round trains on a fresh seeded uniform sample of all rounds, as
+        many trajectories as random(alpha) would hold then (:func:`matched_count`)."""
         return cls("uniform", alpha)
 
     @classmethod
@@ -204,7 +208,32 @@ def plan_deletion(members: Iterable[tuple[str, int, int]], deletion: Deletion, s
 def keep_positions(n: int, alpha: float, seed: int, round: int, purpose: str = "uniform") -> list[int]:
     """Positions 0..n-1 of a seeded random alpha fraction (n - round((1-alpha) n) of them), ascending."""
     drop = _round_half_up((1.0 - _check_alpha(alpha)) * n)
-    if drop == 0:
+    return sample_positions(n, n - drop, seed, round, purpose)
+
+
+def sample_positions(n: int, k: int, seed: int, round: int, purpose: str = "uniform") -> list[int]:
+    """``k`` of the positions 0..n-1, a seeded uniform sample without replacement, ascending."""
+    if not 0 <= k <= n:
+        raise ForgetfulError(f"cannot sample {k} of {n} positions")
+    if k == n:
         return list(range(n))
     rng = XorShift128(seed_words(seed, round, purpose))
-    return floyd_sample(rng, n, n - drop)
+    return floyd_sample(rng, n, k)
+
+
+def matched_count(collected: dict[int, int], alpha: float, round: int) -> int:
+    """How many trajectories random deletion at ``alpha`` would hold when ``round`` trains.
+
+    ``collected`` maps origin round r to n_r, the trajectories collected in r. Random deletion
+    trains round i on N_i = n_i + (N_{i-1} - round((1 - alpha) N_{i-1})) (each boundary deletes an
+    exact count, :meth:`Deletion.delete_count`); this is that recursion, so it equals random's
+    count exactly for the same n_r and is within rounding of the expected survivors
+    sum_r alpha^(i-r) n_r.
+    """
+    d = Deletion.random(alpha)
+    held = 0
+    for r in range(1, int(round) + 1):
+        if r > 1:
+            held -= d.delete_count(held)
+        held += int(collected.get(r, 0))
+    return held

@@ -37,7 +37,7 @@ import redis
 from redis.exceptions import NoScriptError, OutOfMemoryError, ResponseError
 
 from . import lua
-from .deletion import Deletion, RoundDeletion, keep_positions, seed_words
+from .deletion import Deletion, RoundDeletion, matched_count, sample_positions, seed_words
 from .errors import CorruptEntry, SchemaError, StoreError
 from .server import check_no_eviction
 from .trajectory import Trajectory, TrajectorySchema, decode, encode_parts
@@ -368,9 +368,11 @@ class TrajectoryStore:
     def training_set(self, round: int, deletion: Deletion) -> list[Trajectory]:
         """What the learner trains on in ``round``.
 
-        ``uniform(alpha)``: a seeded random subset of N - round((1-alpha) N) of the N stored
-        trajectories, drawn afresh each round from (run seed, round). Every other strategy:
-        everything stored (their deletion already happened at the previous boundaries).
+        ``uniform(alpha)``: a seeded uniform sample of the stored trajectories (every round ever
+        collected; uniform deletes nothing), drawn afresh each round from (run seed, round), of as
+        many as random deletion at alpha would hold now (:func:`~forgetful.store.deletion.matched_count`
+        of the per-round counts): the two strategies train on equal amounts of data. Every other
+        strategy: everything stored (their deletion already happened at the previous boundaries).
         """
         _check_round(round)
         if not isinstance(deletion, Deletion):
@@ -378,7 +380,8 @@ class TrajectoryStore:
         if deletion.name != "uniform":
             return self.read()
         ids = self.ids()
-        keep = keep_positions(len(ids), deletion.alpha, self.seed, round, "uniform")
+        k = min(len(ids), matched_count(self.count_by_round(), deletion.alpha, round))
+        keep = sample_positions(len(ids), k, self.seed, round, "uniform")
         return self.read([ids[p] for p in keep])
 
     # -- round boundary ---------------------------------------------------------------------

@@ -5,6 +5,8 @@
 name: repro-acrobot
 parallel: 2
 settings:
+  # the protocol these committed results were produced under (the default is now fixed-steps)
+  train_protocol: early-stopping
   env: acrobot
   features: LINK_MASS_1,LINK_LENGTH_1
   rounds: 4

@@ -5,6 +5,8 @@
 name: repro-lunarlander
 parallel: 2
 settings:
+  # the protocol these committed results were produced under (the default is now fixed-steps)
+  train_protocol: early-stopping
   env: lunarlander
   features: GRAVITY_X,GRAVITY_Y
   rounds: 4

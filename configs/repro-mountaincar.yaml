@@ -5,6 +5,8 @@
 name: repro-mountaincar
 parallel: 2
 settings:
+  # the protocol these committed results were produced under (the default is now fixed-steps)
+  train_protocol: early-stopping
   env: mountaincar
   features: gravity,force
   rounds: 4

@@ -7,6 +7,8 @@
 name: repro-pendulum
 parallel: 2
 settings:
+  # the protocol these committed results were produced under (the default is now fixed-steps)
+  train_protocol: early-stopping
   env: pendulum
   features: g,l
   rounds: 4

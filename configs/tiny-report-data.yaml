@@ -10,6 +10,7 @@ settings:
   rounds: 3
   samples_per_round: 1000
   eval_contexts_per_set: 2
+  train_protocol: early-stopping
   max_epochs: 1
   envs_per_actor: 4
 grid:

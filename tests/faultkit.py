@@ -40,7 +40,7 @@ def tiny(**kw) -> RunConfig:
     pdir, feats = pendulum_policy()
     base = dict(env="pendulum", features=feats, policy=str(pdir), estimator="mlp-narrow", deletion="random",
                 alpha=0.8, rounds=2, samples_per_round=2000, seed=0, actors=2, envs_per_actor=1,
-                eval_contexts_per_set=2, max_epochs=1, run_id=RUN_ID)
+                eval_contexts_per_set=2, train_protocol="early-stopping", max_epochs=1, run_id=RUN_ID)
     base.update(kw)
     return RunConfig(**base)
 
@@ -51,7 +51,8 @@ def tiny_cli_args(cfg: RunConfig) -> list[str]:
             "--estimator", cfg.estimator, "--deletion", cfg.deletion, "--alpha", str(cfg.alpha),
             "--rounds", str(cfg.rounds), "--samples-per-round", str(cfg.samples_per_round), "--seed", str(cfg.seed),
             "--actors", str(cfg.actors), "--envs-per-actor", str(cfg.envs_per_actor),
-            "--eval-contexts", str(cfg.eval_contexts_per_set), "--max-epochs", str(cfg.max_epochs),
+            "--eval-contexts", str(cfg.eval_contexts_per_set), "--train-protocol", cfg.train_protocol,
+            "--max-epochs", str(cfg.max_epochs),
             "--run-id", cfg.run_id]
 
 

@@ -170,3 +170,23 @@ def test_evaluate_sets_matches_per_set_evaluation(pend):
     np.testing.assert_allclose(both, each, rtol=1e-6)
     with pytest.raises(ForgetfulError, match="cannot evaluate"):
         evaluate_sets(pend, [sample_eval("pendulum", ("g",), n=3)], f)
+
+
+def test_normalised_gap_divides_by_the_gain_over_random_and_leaves_out_contexts_without_one() -> None:
+    from forgetful.evaluate import normalised_gap
+
+    js = [[-100.0, -200.0, -10.0], [-50.0, -60.0, -70.0]]
+    jp = [[-120.0, -200.0, -12.0], [-55.0, -70.0, -90.0]]
+    jr = [[-200.0, -200.0, -210.0], [-150.0, -160.0, -170.0]]
+    g = normalised_gap(js, jp, jr)
+    # set 0: context 1 gains nothing over random (left out); max(20/100, 2/200) = 0.2
+    # set 1: max(5/100, 10/100, 20/100) = 0.2
+    assert g["per_set"] == pytest.approx([0.2, 0.2]) and g["excluded_contexts"] == [1, 0]
+    assert g["mean"] == pytest.approx(0.2) and g["std"] == pytest.approx(0.0)
+    # near J* = 0 the paper's gap explodes, this one does not
+    from forgetful.evaluate import robustness_gap
+
+    assert robustness_gap([[0.2]], [[-30.0]])["mean"] > 100
+    assert normalised_gap([[0.2]], [[-30.0]], [[-300.0]])["mean"] == pytest.approx(30.2 / 300.2)
+    none = normalised_gap([[-200.0]], [[-200.0]], [[-200.0]])
+    assert none["per_set"] == [None] and none["mean"] is None

@@ -34,7 +34,7 @@ def test_prometheus_scrapes_a_running_experiment(prometheus_factory, tmp_path):
     run = subprocess.Popen(
         [sys.executable, "-m", "forgetful.cli", "run", "--policy", str(pdir), "--rounds", "4",
          "--samples-per-round", "3000", "--actors", "1", "--envs-per-actor", "8", "--eval-contexts", "4",
-         "--max-epochs", "3", "--metrics-port", str(port), "--run-id", "prom-run", "--quiet",
+         "--train-protocol", "early-stopping", "--max-epochs", "3", "--metrics-port", str(port), "--run-id", "prom-run", "--quiet",
          "--out", str(tmp_path / "out")],
         stdout=log, stderr=subprocess.STDOUT, env=env)
     try:

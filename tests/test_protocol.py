@@ -163,3 +163,22 @@ def test_run_identity_names_the_policy(tmp_path) -> None:
     (copy / "manifest.json").write_text(json.dumps(manifest))
     other = _cfg(policy=str(copy)).validated()
     assert other.policy_digest != a.policy_digest and other.run_id != a.run_id
+
+
+def test_a_sweep_varying_only_the_policy_makes_distinct_runs(tmp_path) -> None:
+    import shutil
+
+    from forgetful.experiments.sweep import parse_sweep
+    from forgetful.policy import shipped_policy_dir
+
+    folders = []
+    for name in ("old", "retrained"):
+        d = tmp_path / name
+        shutil.copytree(shipped_policy_dir("pendulum", "g"), d)
+        m = json.loads((d / "manifest.json").read_text())
+        m["note"] = name
+        (d / "manifest.json").write_text(json.dumps(m))
+        folders.append(str(d))
+    spec = parse_sweep({"grid": {"env": "pendulum", "features": ["g"], "policy": folders, "seed": [0]}})
+    assert len(spec.runs) == 2 and len({c.run_id for c in spec.runs}) == 2
+    assert len({c.policy_digest for c in spec.runs}) == 2

@@ -116,6 +116,14 @@ def test_pendulum_estimator_learns_and_beats_the_default_context(ray_cluster, tm
     (["--estimator", "cnn"], "unknown estimator 'cnn'"),
     (["--deletion", "lifo"], "unknown deletion strategy 'lifo'"),
     (["--redis", "redis://127.0.0.1:1/0"], "127.0.0.1:1"),
+    (["--train-steps", "0"], "train-steps=0 must be a positive integer"),
+    (["--train-steps", "-3"], "train-steps=-3 must be a positive integer"),
+    (["--train-protocol", "nope"], "unknown train protocol 'nope'"),
+    (["--train-protocol", "authors", "--train-steps", "5"], "train-steps=5 applies to --train-protocol fixed-steps"),
+    (["--max-epochs", "4"], "max-epochs=4 applies to --train-protocol early-stopping"),
+    (["--deletion", "age-weighted", "--alpha", "0"], "alpha=0.0 must be in (0, 1]"),
+    (["--deletion", "adaptive", "--alpha-set", "0.5,1.7"], "alpha 1.7 is outside (0, 1]"),
+    (["--deletion", "random", "--alpha-set", "0.5"], "applies to --deletion adaptive only"),
     (["--env", "acrobot", "--features", "LINK_MASS_1", "--policy", "POLICY_G"], "is for env 'pendulum'"),
 ])
 def test_bad_input_is_one_line_error(args, needle, tmp_path) -> None:

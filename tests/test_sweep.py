@@ -43,7 +43,7 @@ settings:
   rounds: {rounds}
   samples_per_round: 1000
   eval_contexts_per_set: 2
-  max_epochs: 1
+  train_steps: 20
   envs_per_actor: 4
 grid:
 {grid}""")

@@ -226,18 +226,30 @@ def step_batches(n: int, batch_size: int, steps: int, gen: torch.Generator) -> t
     return torch.cat(perms)[:need].view(steps, batch_size)
 
 
+def weighted_batches(weights: torch.Tensor, batch_size: int, steps: int, gen: torch.Generator) -> torch.Tensor:
+    """``(steps, batch)`` indices drawn with replacement, each item with probability proportional to its weight."""
+    return torch.multinomial(weights, steps * batch_size, replacement=True, generator=gen).view(steps, batch_size)
+
+
 def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val: Sequence[Example],
                 cfg: TrainConfig, round_seed: int,
-                on_epoch: Callable[[int, nn.Module, float, float | None], None] | None = None) -> TrainReport:
+                on_epoch: Callable[[int, nn.Module, float, float | None], None] | None = None,
+                weights: Sequence[float] | None = None) -> TrainReport:
     """Train ``model`` in place on ``train`` as ``cfg`` says (fixed steps, or epochs with early stopping).
 
     With early stopping the weights of the best validation epoch are kept; with no validation
     examples (or fixed steps) the final weights are kept and ``val_loss`` is the final weights'
-    loss on ``val`` (None when it is empty).
+    loss on ``val`` (None when it is empty). ``weights`` (one per training example, the
+    age-weighted rule) makes minibatches draws with replacement in proportion to them (an MLP's
+    windows carry their trajectory's weight) instead of passes over the data; an epoch is then as
+    many draws as there are items.
     """
     t0 = time.perf_counter()
     gen = torch.Generator().manual_seed(int(round_seed) & 0x7FFFFFFF)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    train_all = list(train)
+    if weights is not None and len(weights) != len(train_all):
+        raise ValueError(f"{len(weights)} weights for {len(train_all)} training examples")
     train = [e for e in train if len(e.x)]
     val = [e for e in val if len(e.x)]
     if not train:
@@ -271,9 +283,19 @@ def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val
     model.train()
     history: list[dict] = []
     n_items = len(train) if recurrent else X.shape[0]
+    item_w = None
+    if weights is not None:
+        w = np.asarray([wi for wi, e in zip(weights, train_all) if len(e.x)], np.float64)
+        item_w = torch.from_numpy(w if recurrent else np.repeat(w, [len(e.x) for e in train]))
+
+    def batches(steps: int) -> torch.Tensor:
+        if item_w is not None:
+            return weighted_batches(item_w, cfg.batch_size, steps, gen)
+        return step_batches(n_items, cfg.batch_size, steps, gen)
+
     if cfg.steps > 0:
         tot, cnt = 0.0, 0
-        for idx in step_batches(n_items, cfg.batch_size, cfg.steps, gen):
+        for idx in batches(cfg.steps):
             a, w = step(idx)
             tot, cnt = tot + a, cnt + w
         train_loss = tot / max(cnt, 1)
@@ -291,7 +313,8 @@ def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val
     epoch = 0
     for epoch in range(1, cfg.max_epochs + 1):
         tot, cnt = 0.0, 0
-        perm = torch.randperm(n_items, generator=gen)
+        perm = torch.randperm(n_items, generator=gen) if item_w is None else \
+            weighted_batches(item_w, n_items, 1, gen)[0]
         for i in range(0, n_items, cfg.batch_size):
             a, w = step(perm[i:i + cfg.batch_size])
             tot, cnt = tot + a, cnt + w

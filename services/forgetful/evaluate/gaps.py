@@ -11,8 +11,10 @@ A J* of exactly 0 makes the shortfall undefined: it is an error, never silently 
 Where J* comes near 0 that relative shortfall measures the denominator rather than the estimator,
 so beside it :func:`normalised_gap` divides by what the true context gains over random actions,
 ``J*(c) - J_random(c)``: the share of that gain which the estimator loses (0 as good as the true
-context, 1 no better than random actions). A context where J* does not beat random actions has no
-gain to lose and is an error there.
+context, 1 no better than random actions). A context where J* does not beat random actions (the
+policy fails there even with the true context, e.g. MountainCar episodes that never reach the
+goal: -200 either way) has no gain to lose: it is left out of that set's maximum and counted in
+``excluded_contexts``; a set with no context left has no value (None).
 """
 
 from __future__ import annotations
@@ -48,15 +50,17 @@ def mean_gap(j_star, j_pi) -> dict:
 
 
 def normalised_gap(j_star, j_pi, j_random) -> dict:
-    """``{"mean", "std", "per_set"}``: per set max_c (J* - J_pi) / (J* - J_random); mean and population std."""
+    """``{"mean", "std", "per_set", "excluded_contexts"}``: per set max_c (J* - J_pi) / (J* - J_random)
+    over the contexts where J* beats random actions; mean and population std over the sets that
+    have such contexts (None when none has)."""
     js, jp, jr = (np.atleast_2d(np.asarray(a, dtype=np.float64)) for a in (j_star, j_pi, j_random))
     if not js.shape == jp.shape == jr.shape or js.size == 0:
         raise ForgetfulError(f"J* {js.shape}, J_pi {jp.shape} and J_random {jr.shape} must have one non-empty "
                              f"(sets, contexts) shape")
     gain = js - jr
-    if np.any(gain <= 0):
-        s, c = np.argwhere(gain <= 0)[0]
-        raise ForgetfulError(f"J*(c) {js[s, c]:g} does not beat random actions ({jr[s, c]:g}) for set {s}, "
-                             f"context {c}: the normalised gap is undefined there")
-    per = ((js - jp) / gain).max(axis=1)
-    return {"mean": float(per.mean()), "std": float(per.std(ddof=0)), "per_set": [float(x) for x in per]}
+    ok = gain > 0
+    ratio = np.where(ok, (js - jp) / np.where(ok, gain, 1.0), -np.inf)
+    per = [float(r.max()) if o.any() else None for r, o in zip(ratio, ok)]
+    vals = np.array([v for v in per if v is not None])
+    return {"mean": float(vals.mean()) if vals.size else None, "std": float(vals.std(ddof=0)) if vals.size else None,
+            "per_set": per, "excluded_contexts": [int((~o).sum()) for o in ok]}

@@ -16,7 +16,7 @@ A sweep file has four top-level keys (any other is refused)::
         seed: [0, 1, 2]
 
 Every key of ``settings`` and of a block is a :class:`~forgetful.runtime.config.RunConfig` field
-(``redis``, ``ray_address``, ``metrics_port`` and ``run_id`` are the sweep's to set); a block value
+(``redis``, ``ray_address``, ``metrics_port``, ``run_id`` and ``policy_digest`` are the sweep's to set); a block value
 that is a list is an axis, a scalar is one value, and a block overrides ``settings``. Runs are the
 union of the blocks' products, deduplicated by run id. Sweeps default to ``actors: 1`` so that
 several runs fit on a few cores.
@@ -60,7 +60,7 @@ from ..runtime.config import RunConfig
 #: Top-level keys of a sweep file.
 SWEEP_KEYS = ("name", "parallel", "settings", "grid")
 #: RunConfig fields the sweep itself sets for every run.
-MANAGED = ("redis", "ray_address", "metrics_port", "run_id", "extra")
+MANAGED = ("redis", "ray_address", "metrics_port", "run_id", "extra", "policy_digest")
 #: Settings a sweep changes from RunConfig's defaults (unless the file sets them).
 SWEEP_DEFAULTS = {"actors": 1}
 

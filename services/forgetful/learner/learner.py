@@ -20,6 +20,7 @@ from ..estimator.table import WeightsTable
 from ..estimator.training import Example, TrainConfig, loss_on, make_example, train_round
 from ..estimator.weights import EstimatorIdentity, load_weights, serialise
 from ..store import Deletion, TrajectoryStore, connect
+from .adaptive import choose_alpha
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,7 @@ class Learner:
         self.env_spec = get_spec(ident.env)
         self.client, _ = connect(redis_url)
         self.store = TrajectoryStore(self.client, cfg.run_id, seed=cfg.seed)
+        self.store.declare_deletion(cfg.deletion)  # refused if the run was declared with another
         self.table = WeightsTable(self.store)
         self.model = build(ident.spec)  # seeded init: the same run seed gives the same start
         self.version = self.table.latest_version()
@@ -92,16 +94,26 @@ class Learner:
         recurrent = self.ident.spec.recurrent
         fresh = [t for t in stored if t.round == round_]
         deployment_prev = loss_on(self.model, recurrent, self._examples(fresh)) if round_ > 1 else None
-        train, val = [], []
+        deletion = self.cfg.deletion
+        train, val, weights = [], [], []
         for t in trajs:
             held = self.cfg.train.validation_side(t.id, t.round, round_, self.cfg.seed)
             (val if held else train).append(self._example(t))
+            if not held:
+                weights.append(deletion.age_weight(round_ - t.round))
         read_s = time.perf_counter() - t0
-        rep = train_round(self.model, recurrent, train, val, self.cfg.train,
-                          round_seed=self.cfg.seed * 1000 + round_)
+        start_state = ({k: v.detach().clone() for k, v in self.model.state_dict().items()}
+                       if deletion.name == "adaptive" else None)
+        round_seed = self.cfg.seed * 1000 + round_
+        rep = train_round(self.model, recurrent, train, val, self.cfg.train, round_seed=round_seed,
+                          weights=weights if deletion.name == "age-weighted" else None)
         by_origin = {}
         for r in sorted({t.round for t in stored}):
             by_origin[int(r)] = loss_on(self.model, recurrent, self._examples([t for t in stored if t.round == r]))
+        choice = None
+        if deletion.name == "adaptive":
+            choice = choose_alpha(deletion, stored, round_, self.cfg.seed, self.ident.spec, start_state,
+                                  self.cfg.train, self._example, round_seed)
         t1 = time.perf_counter()
         manifest, blob = serialise(self.model, self.ident, version=round_, round_=round_,
                                    train_loss=rep.train_loss, val_loss=rep.val_loss)
@@ -116,6 +128,8 @@ class Learner:
             "val_loss_predict_mean": rep.val_loss_predict_mean, "epochs": rep.epochs,
             "gradient_steps": rep.gradient_steps, "deployment_loss_prev": deployment_prev,
             "loss_by_origin_round": by_origin,
+            "alpha_chosen": choice.alpha if choice else None,
+            "alpha_losses": {repr(a): v for a, v in choice.losses.items()} if choice else None,
             "samples_per_second": rep.samples_per_second, "train_seconds": rep.seconds,
             "read_seconds": read_s, "publish_seconds": time.perf_counter() - t1,
             "corrupt_skipped": int(self.store.skipped_corrupt),

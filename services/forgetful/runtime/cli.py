@@ -17,8 +17,11 @@ def run_cmd(
     env: str = typer.Option("pendulum", help="Contextual environment (see `forgetful envs`)."),
     features: str = typer.Option("g", help="Varied context features, comma-separated."),
     estimator: str = typer.Option("mlp-narrow", help="mlp-wide, mlp-narrow, lstm or gru."),
-    deletion: str = typer.Option("random", help="random, stale, uniform or none."),
-    alpha: float = typer.Option(0.8, help="Retention fraction in (0, 1]."),
+    deletion: str = typer.Option("random", help="random, stale, uniform, none, age-weighted or adaptive."),
+    alpha: float = typer.Option(0.8, help="Retention fraction in (0, 1] (age-weighted: weight decay per round "
+                                "of age)."),
+    alpha_set: str = typer.Option("", help="adaptive only: the alphas it chooses from at each boundary, "
+                                  "comma-separated (default 0.5,0.8,0.9,1)."),
     rounds: int = typer.Option(6, help="Rounds R."),
     samples_per_round: int = typer.Option(20000, help="Environment steps collected per round (exact)."),
     seed: int = typer.Option(0, help="Run seed."),
@@ -76,7 +79,8 @@ def run_cmd(
         if out is None:
             raise ForgetfulError("--out DIR is required (or --resume DIR)")
         cfg = RunConfig(env=env, features=tuple(f.strip() for f in features.split(",") if f.strip()),
-                        estimator=estimator, deletion=deletion, alpha=alpha, rounds=rounds,
+                        estimator=estimator, deletion=deletion, alpha=alpha,
+                        alpha_set=_alpha_set(alpha_set), rounds=rounds,
                         samples_per_round=samples_per_round, seed=seed, policy=policy, actors=actors,
                         envs_per_actor=envs_per_actor, history=history, eval_episodes=eval_episodes,
                         eval_contexts_per_set=eval_contexts, train_protocol=train_protocol,
@@ -144,6 +148,18 @@ def bench_cmd(
                     typer.echo(f"  {k}.{k2}: {v2}")
             else:
                 typer.echo(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
+
+
+def _alpha_set(text: str) -> tuple[float, ...] | None:
+    if not text.strip():
+        return None
+    out = []
+    for part in text.split(","):
+        try:
+            out.append(float(part))
+        except ValueError:
+            raise ForgetfulError(f"--alpha-set {text!r}: {part.strip()!r} is not a number") from None
+    return tuple(out)
 
 
 def _sigterm_as_interrupt(signum, frame) -> None:

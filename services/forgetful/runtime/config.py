@@ -13,6 +13,7 @@ from ..errors import ForgetfulError
 from ..estimator.models import ARCHITECTURES
 from ..estimator.training import PROTOCOLS, TrainConfig
 from ..store import STRATEGIES, Deletion
+from ..store.deletion import DEFAULT_ALPHA_SET
 
 
 @dataclass(frozen=True)
@@ -23,8 +24,11 @@ class RunConfig:
         env: registry environment.
         features: varied context features (estimator output order).
         estimator: ``mlp-wide``, ``mlp-narrow``, ``lstm`` or ``gru``.
-        deletion: ``random``, ``stale``, ``uniform`` or ``none``.
-        alpha: retention fraction in (0, 1] (ignored by ``none``).
+        deletion: ``random``, ``stale``, ``uniform``, ``none``, ``age-weighted`` or ``adaptive``.
+        alpha: retention fraction in (0, 1] (ignored by ``none``; for ``adaptive`` it is set to
+            the largest of ``alpha_set``).
+        alpha_set: the alphas ``adaptive`` chooses from at each boundary (None = 0.5, 0.8, 0.9,
+            1.0); only for ``adaptive``.
         rounds: number of rounds R.
         samples_per_round: environment steps collected per round, met exactly in whole trajectories.
         seed: run seed (collection, deletion, training, evaluation order).
@@ -58,6 +62,7 @@ class RunConfig:
     estimator: str = "mlp-narrow"
     deletion: str = "random"
     alpha: float = 0.8
+    alpha_set: tuple[float, ...] | None = None
     rounds: int = 6
     samples_per_round: int = 20000
     seed: int = 0
@@ -105,7 +110,14 @@ class RunConfig:
         if self.policy_digest and self.policy_digest != digest:
             raise ForgetfulError(f"the policy {self.policy_dir(feats)} changed since this run started (digest "
                                  f"{digest}, the run has {self.policy_digest}); rerun into a new --out")
-        cfg = replace(self, features=feats, alpha=float(self.alpha), policy_digest=digest,
+        alpha, alpha_set = float(self.alpha), self.alpha_set
+        if self.deletion == "adaptive":
+            alpha_set = Deletion.adaptive(alpha_set or DEFAULT_ALPHA_SET).alpha_set
+            alpha = max(alpha_set)
+        elif alpha_set:
+            raise ForgetfulError(f"alpha-set={','.join(map(str, alpha_set))} applies to --deletion adaptive only, "
+                                 f"not {self.deletion!r}")
+        cfg = replace(self, features=feats, alpha=alpha, alpha_set=alpha_set, policy_digest=digest,
                       train_steps=tcfg.steps if self.train_protocol == "fixed-steps" else None)
         if not cfg.run_id:
             cfg = replace(cfg, run_id=cfg.derived_run_id())
@@ -124,7 +136,8 @@ class RunConfig:
 
     @property
     def deletion_value(self) -> Deletion:
-        return Deletion.parse(self.deletion, self.alpha if self.deletion != "none" else 1.0)
+        return Deletion.parse(self.deletion, self.alpha if self.deletion != "none" else 1.0,
+                              self.alpha_set if self.deletion == "adaptive" else None)
 
     def identity(self) -> dict:
         """The settings that decide the run's data (not where it runs)."""
@@ -142,6 +155,7 @@ class RunConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["features"] = list(self.features)
+        d["alpha_set"] = list(self.alpha_set) if self.alpha_set else None
         d.pop("extra")
         return d
 
@@ -154,6 +168,8 @@ class RunConfig:
         d = dict(d)
         if "features" in d:
             d["features"] = tuple(d["features"]) if not isinstance(d["features"], str) else d["features"]
+        if d.get("alpha_set"):
+            d["alpha_set"] = tuple(d["alpha_set"])
         return cls(**d)
 
 

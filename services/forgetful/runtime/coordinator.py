@@ -191,6 +191,7 @@ class Run:
                     f"the given URL runs appendonly={durability.get('appendonly')} appendfsync="
                     f"{durability.get('appendfsync')}; configure the server (CONFIG SET appendonly yes; "
                     f"CONFIG SET appendfsync {want}) or drop the option")
+            store.declare_deletion(cfg.deletion_value)  # once per run; a resume must agree
             store.declare_schema(TrajectorySchema(
                 env=cfg.env, features=cfg.features, obs_shape=(int(policy.state_dim),), obs_dtype="float32",
                 action_shape=() if policy.discrete else tuple(policy.action_space.shape),
@@ -294,8 +295,10 @@ class Run:
 
                 self.progress(f"round {r}/{cfg.rounds}: delete ({deletion})")
                 t2 = time.perf_counter()
+                # adaptive: the alpha the learner chose for this boundary (on round r's held-out data)
+                boundary = deletion.chosen(tr["alpha_chosen"]) if deletion.name == "adaptive" else deletion
                 with metrics.phase("delete"):
-                    dl = guard.call(r, "delete", lambda: store.end_round(r, deletion))
+                    dl = guard.call(r, "delete", lambda: store.end_round(r, boundary))
                 td = time.perf_counter() - t2
                 metrics.trajectories_deleted(dl.deleted)
                 metrics.store_composition(guard.call(r, "delete", store.count_by_round))
@@ -307,7 +310,8 @@ class Run:
                     "store_trajectories": tr.get("store_trajectories"),
                     "store_by_origin_round": {str(k): v for k, v in tr.get("store_by_origin_round", {}).items()},
                     "trained_trajectories": tr.get("trained_trajectories"),
-                    "deleted_trajectories": dl.deleted, "train_loss": tr.get("train_loss"),
+                    "deleted_trajectories": dl.deleted, "alpha_chosen": tr.get("alpha_chosen"),
+                    "alpha_losses": tr.get("alpha_losses"), "train_loss": tr.get("train_loss"),
                     "val_loss": tr.get("val_loss"), "val_loss_predict_mean": tr.get("val_loss_predict_mean"),
                     "epochs": tr.get("epochs"), "gradient_steps": tr.get("gradient_steps"),
                     "deployment_loss": None,

@@ -12,6 +12,11 @@ is a pure function of (the set of stored ids with their origin rounds, run seed,
 - ``stale``: the k oldest by origin round; within the one origin round that is only partly deleted,
   the positions are drawn as for random (a fixed tie-break such as "lowest id first" would always
   delete actor 0's episodes first);
+- ``adaptive``: random deletion with the alpha chosen at that boundary from a declared set (the
+  learner chooses it on the freshest round's held-out trajectories; see ``learner/adaptive.py``);
+- ``age-weighted`` deletes nothing: the learner draws its minibatches with each trajectory weighted
+  by alpha^(age in rounds), so each round contributes in expectation what random deletion keeps,
+  without losing the old data for good;
 - ``uniform`` and ``none`` delete nothing. Uniform instead trains, each round, on a fresh seeded
   uniform sample over everything ever collected, of exactly as many trajectories as random
   deletion at the same alpha would hold at that round (:func:`matched_count`), so that the two
@@ -31,7 +36,9 @@ from typing import Iterable, Sequence
 
 from ..errors import ForgetfulError
 
-STRATEGIES = ("random", "stale", "uniform", "none")
+STRATEGIES = ("random", "stale", "uniform", "none", "age-weighted", "adaptive")
+#: The default set ``adaptive`` chooses alpha from.
+DEFAULT_ALPHA_SET = (0.5, 0.8, 0.9, 1.0)
 _M32 = 0xFFFFFFFF
 
 
@@ -53,13 +60,18 @@ def _check_alpha(alpha: object) -> float:
 class Deletion:
     """A deletion strategy with its keep fraction ``alpha`` in (0, 1].
 
-    Build with :meth:`random`, :meth:`stale`, :meth:`uniform`, :meth:`none` or :meth:`parse`.
+    Build with :meth:`random`, :meth:`stale`, :meth:`uniform`, :meth:`none`, :meth:`age_weighted`,
+    :meth:`adaptive` or :meth:`parse`.
     """
 
     name: str
-    """One of ``random``, ``stale``, ``uniform``, ``none``."""
+    """One of :data:`STRATEGIES`."""
     alpha: float
-    """Fraction kept per round (random/stale) or trained on (uniform); 1.0 for none."""
+    """Fraction kept per round (random/stale/adaptive), trained on (uniform) or the weight decay per
+    round of age (age-weighted); 1.0 for none. For a declared ``adaptive`` it is the largest of
+    :attr:`alpha_set`; a boundary applies the alpha chosen there."""
+    alpha_set: tuple[float, ...] = ()
+    """``adaptive`` only: the alphas it chooses from, ascending."""
 
     def __post_init__(self) -> None:
         if self.name not in STRATEGIES:
@@ -67,6 +79,35 @@ class Deletion:
         object.__setattr__(self, "alpha", _check_alpha(self.alpha))
         if self.name == "none" and self.alpha != 1.0:
             object.__setattr__(self, "alpha", 1.0)
+        if self.alpha_set:
+            if self.name != "adaptive":
+                raise ForgetfulError(f"alpha-set is for the adaptive strategy only, not {self.name!r}")
+            object.__setattr__(self, "alpha_set", tuple(sorted({_check_alpha(a) for a in self.alpha_set})))
+
+    @classmethod
+    def age_weighted(cls, alpha: float) -> "Deletion":
+        """Nothing is deleted; minibatches weight each trajectory by alpha^(age in rounds)."""
+        return cls("age-weighted", alpha)
+
+    @classmethod
+    def adaptive(cls, alpha_set=DEFAULT_ALPHA_SET) -> "Deletion":
+        """Random deletion whose alpha is chosen at each boundary from ``alpha_set``."""
+        alphas = tuple(alpha_set)
+        if not alphas:
+            raise ForgetfulError("alpha-set is empty: adaptive needs at least one alpha to choose from")
+        checked = tuple(_check_alpha(a) for a in alphas)
+        return cls("adaptive", max(checked), checked)
+
+    def chosen(self, alpha: float) -> "Deletion":
+        """The boundary deletion of a declared ``adaptive`` once ``alpha`` (one of its set) is chosen."""
+        a = _check_alpha(alpha)
+        if self.name != "adaptive" or a not in self.alpha_set:
+            raise ForgetfulError(f"alpha {alpha!r} is not one of {self}'s choices")
+        return Deletion("adaptive", a)
+
+    def age_weight(self, age: int) -> float:
+        """The sampling weight of a trajectory ``age`` rounds old (1 unless age-weighted)."""
+        return self.alpha ** int(age) if self.name == "age-weighted" else 1.0
 
     @classmethod
     def random(cls, alpha: float) -> "Deletion":
@@ -90,25 +131,55 @@ class Deletion:
         return cls("none", 1.0)
 
     @classmethod
-    def parse(cls, name: str, alpha: float = 1.0) -> "Deletion":
-        """The strategy called ``name`` with keep fraction ``alpha`` (validated even for none)."""
+    def parse(cls, name: str, alpha: float = 1.0, alpha_set=None) -> "Deletion":
+        """The strategy called ``name`` with keep fraction ``alpha`` (validated even for none);
+        ``adaptive`` chooses from ``alpha_set`` (default :data:`DEFAULT_ALPHA_SET`) instead."""
         key = str(name).strip().lower()
         if key not in STRATEGIES:
             raise ForgetfulError(f"deletion strategy {name!r} is unknown; choose one of {', '.join(STRATEGIES)}")
         a = _check_alpha(alpha)
+        if key == "adaptive":
+            return cls.adaptive(alpha_set or DEFAULT_ALPHA_SET)
+        if alpha_set:
+            raise ForgetfulError(f"alpha-set is for the adaptive strategy only, not {key!r}")
         return cls.none() if key == "none" else cls(key, a)
 
     @property
     def deletes(self) -> bool:
         """Whether a round boundary removes anything under this strategy."""
-        return self.name in ("random", "stale") and self.alpha < 1.0
+        return self.name in ("random", "stale", "adaptive") and self.alpha < 1.0
 
     def delete_count(self, n: int) -> int:
         """How many of ``n`` stored trajectories a boundary deletes (0 unless :attr:`deletes`)."""
         return _round_half_up((1.0 - self.alpha) * n) if self.deletes else 0
 
     def __str__(self) -> str:
+        if self.name == "adaptive" and self.alpha_set:
+            return f"adaptive({','.join(f'{a:g}' for a in self.alpha_set)})"
         return "none" if self.name == "none" else f"{self.name}({self.alpha:g})"
+
+    def to_spec(self) -> str:
+        """A canonical text form, what the store records as the run's declared deletion:
+        ``name(alpha)``, ``none``, or ``adaptive[a1,a2,...]`` for a declared adaptive."""
+        if self.name == "adaptive" and self.alpha_set:
+            return f"adaptive[{','.join(repr(a) for a in self.alpha_set)}]"
+        return "none" if self.name == "none" else f"{self.name}({self.alpha!r})"
+
+    @classmethod
+    def from_spec(cls, spec: str) -> "Deletion":
+        """The inverse of :meth:`to_spec`."""
+        text = str(spec).strip()
+        try:
+            if text == "none":
+                return cls.none()
+            if text.startswith("adaptive[") and text.endswith("]"):
+                return cls.adaptive([float(v) for v in text[len("adaptive["):-1].split(",")])
+            name, _, rest = text.partition("(")
+            if rest.endswith(")"):
+                return cls(name, float(rest[:-1]))
+        except ValueError:
+            pass
+        raise ForgetfulError(f"deletion {spec!r} is not of the form name(alpha), none or adaptive[a1,...]")
 
 
 @dataclass(frozen=True)
@@ -194,7 +265,7 @@ def plan_deletion(members: Iterable[tuple[str, int, int]], deletion: Deletion, s
     if k == 0:
         return []
     rng = XorShift128(seed_words(seed, round, deletion.name))
-    if deletion.name == "random":
+    if deletion.name in ("random", "adaptive"):
         return [order[p][1] for p in floyd_sample(rng, n, k)]
     # stale: rounds strictly older than the boundary member's round go entirely; the boundary round
     # gives up the rest, drawn at random among its members.

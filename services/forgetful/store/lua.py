@@ -86,7 +86,7 @@ end
 local n = redis.call('ZCARD', KEYS[1])
 local strategy = ARGV[2]
 local k = 0
-if strategy == 'random' or strategy == 'stale' then
+if strategy == 'random' or strategy == 'stale' or strategy == 'adaptive' then
   k = math.floor(tonumber(ARGV[4]) * n + 0.5)
 end
 
@@ -120,7 +120,7 @@ end
 local ids, scores = {}, {}
 if k > 0 then
   local pos = {}
-  if strategy == 'random' then
+  if strategy == 'random' or strategy == 'adaptive' then
     floyd(n, k, 0, pos)
   else
     -- stale: every round older than the k-th oldest member's round goes; that round gives the rest.

@@ -10,7 +10,8 @@ Key layout (all keys of a run share the Redis Cluster hash tag ``{run_id}``):
 ``fg:{run}:ends``          hash    round -> JSON report of that round boundary
 ``fg:{run}:dels``          hash    round -> newline-joined ids deleted at that boundary
 ``fg:{run}:stat``          hash    ``last_round``, ``deleted_total``, ``refused_late``, ``gc_round``
-``fg:{run}:cfg``           hash    ``seed``: the run seed the boundaries were drawn with
+``fg:{run}:cfg``           hash    ``seed``: the run seed the boundaries were drawn with;
+                                   ``deletion``: the run's declared :class:`Deletion` (spec text)
 ``fg:{run}:corrupt``       set     ids whose stored value did not decode (seen by any reader)
 ``fg:{run}:meta:NAME``     string  small blobs (weights, manifests) put by other components
 ``fg:runs``                set     run ids with a schema or meta on this server (for list_runs)
@@ -321,6 +322,43 @@ class TrajectoryStore:
             out.append((_s(m), r, t))
         return out
 
+    # -- the run's deletion strategy, declared once --------------------------------------
+    def declare_deletion(self, deletion: Deletion) -> Deletion:
+        """Record ``deletion`` as the run's strategy (once, in the ``cfg`` hash) and return it.
+
+        Declaring the same strategy again is a no-op; any other is refused: a run's data is
+        deleted (or weighted) by one rule from its first boundary to its last.
+        """
+        if not isinstance(deletion, Deletion):
+            raise StoreError(f"deletion must be a Deletion value, got {deletion!r}")
+        spec = deletion.to_spec()
+        self.client.hsetnx(self.keys.cfg, "deletion", spec)
+        have = self.client.hget(self.keys.cfg, "deletion")
+        if have is not None and _s(have) != spec:
+            raise StoreError(f"run {self.run_id!r} was declared with deletion {_s(have)}, not {spec}; "
+                             f"a run keeps one deletion strategy (use another run id)")
+        return deletion
+
+    def declared_deletion(self) -> Deletion | None:
+        """The run's declared deletion strategy (None before :meth:`declare_deletion`)."""
+        have = self.client.hget(self.keys.cfg, "deletion")
+        return Deletion.from_spec(_s(have)) if have is not None else None
+
+    def _deletion_for(self, deletion: Deletion | None, what: str) -> Deletion:
+        """``deletion`` checked against the declared one, or the declared one when None."""
+        declared = self.declared_deletion()
+        if deletion is None:
+            if declared is None:
+                raise StoreError(f"run {self.run_id!r}: {what} needs a deletion strategy; none was declared")
+            return declared
+        if not isinstance(deletion, Deletion):
+            raise StoreError(f"deletion must be a Deletion value, got {deletion!r}")
+        if declared is not None and deletion != declared and not (
+                declared.name == "adaptive" and deletion.name == "adaptive" and deletion.alpha in declared.alpha_set):
+            raise StoreError(f"run {self.run_id!r} was declared with deletion {declared.to_spec()}, not "
+                             f"{deletion.to_spec()}")
+        return deletion
+
     # -- reading ----------------------------------------------------------------------------
     def read(self, ids: Sequence[str] | None = None) -> list[Trajectory]:
         """The stored trajectories (all, in canonical order, or those of ``ids`` in that order).
@@ -365,18 +403,19 @@ class TrajectoryStore:
         except redis.exceptions.RedisError:  # reporting must not stop a reader
             pass
 
-    def training_set(self, round: int, deletion: Deletion) -> list[Trajectory]:
+    def training_set(self, round: int, deletion: Deletion | None = None) -> list[Trajectory]:
         """What the learner trains on in ``round``.
 
         ``uniform(alpha)``: a seeded uniform sample of the stored trajectories (every round ever
         collected; uniform deletes nothing), drawn afresh each round from (run seed, round), of as
         many as random deletion at alpha would hold now (:func:`~forgetful.store.deletion.matched_count`
         of the per-round counts): the two strategies train on equal amounts of data. Every other
-        strategy: everything stored (their deletion already happened at the previous boundaries).
+        strategy: everything stored (their deletion already happened at the previous boundaries;
+        age-weighted weights, rather than drops, the old rounds when minibatches are drawn).
+        ``deletion`` defaults to the run's declared one, and must agree with it when given.
         """
         _check_round(round)
-        if not isinstance(deletion, Deletion):
-            raise StoreError(f"deletion must be a Deletion value, got {deletion!r}")
+        deletion = self._deletion_for(deletion, "training_set")
         if deletion.name != "uniform":
             return self.read()
         ids = self.ids()
@@ -385,11 +424,13 @@ class TrajectoryStore:
         return self.read([ids[p] for p in keep])
 
     # -- round boundary ---------------------------------------------------------------------
-    def end_round(self, round: int, deletion: Deletion) -> RoundDeletion:
+    def end_round(self, round: int, deletion: Deletion | None = None) -> RoundDeletion:
         """Apply ``deletion`` at the end of ``round``, atomically, and return what it did.
 
         Random and stale delete exactly round((1-alpha) N) of the N trajectories stored at that
-        instant (see :mod:`forgetful.store.deletion` for the plan); uniform and none delete nothing.
+        instant (see :mod:`forgetful.store.deletion` for the plan), adaptive as random with the
+        alpha chosen for this boundary (``declared.chosen(alpha)``); uniform, age-weighted and none
+        delete nothing. ``deletion`` defaults to the run's declared one and must agree with it.
         A batch written concurrently becomes visible wholly before the boundary (and may be
         deleted) or wholly after it (and is kept). The deletion is the atomic removal from the
         index; the payloads are freed right after (a later boundary finishes that if this process
@@ -398,8 +439,10 @@ class TrajectoryStore:
         ended one, or another run seed than earlier boundaries used is refused.
         """
         _check_round(round)
-        if not isinstance(deletion, Deletion):
-            raise StoreError(f"deletion must be a Deletion value, got {deletion!r}")
+        deletion = self._deletion_for(deletion, "end_round")
+        if deletion.name == "adaptive" and deletion.alpha_set:
+            raise StoreError(f"run {self.run_id!r}: an adaptive boundary needs its chosen alpha "
+                             f"(end_round(round, declared.chosen(alpha)))")
         args = [int(round), deletion.name, repr(deletion.alpha), repr(1.0 - deletion.alpha),
                 *seed_words(self.seed, round, deletion.name), self.seed]
         self._finish_free()  # a previous boundary whose caller died before freeing its payloads
@@ -467,6 +510,7 @@ class TrajectoryStore:
         return {
             "run_id": self.run_id,
             "schema": schema.to_dict() if schema else None,
+            "deletion": (lambda d: d.to_spec() if d else None)(self.declared_deletion()),
             "trajectories": int(n),
             "steps": sum(d["steps"] for d in by_round.values()),
             "by_origin_round": by_round,

@@ -50,10 +50,17 @@ def report_cmd(
     folder: Path = typer.Argument(..., help="Folder searched (recursively) for result.json files."),
     estimator: str = typer.Option("lstm", help="Estimator of the alpha table and the store-composition plot."),
     out: Path = typer.Option(None, help="Where tables.md and the plots go (default: FOLDER)."),
+    select_seeds: str = typer.Option(None, "--select-seeds",
+                                     help="Seeds the best alpha < 1 is chosen on, e.g. 0,1,2 (default: 0-2 where present)."),
+    score_seeds: str = typer.Option(None, "--score-seeds",
+                                    help="Seeds the choice is scored on (default: every other seed in the results)."),
 ) -> None:
-    """Paper-style tables (tables.md) and PNG plots from every result.json under FOLDER."""
-    from .report import build_report
+    """Paper-style tables (tables.md) and PNG plots from every result.json under FOLDER; deletion's
+    effect is chosen on the selection seeds and scored, with paired bootstrap intervals, on the others."""
+    from .report import build_report, parse_seeds
 
-    written = build_report(folder, estimator=estimator, out=out)
+    sel = parse_seeds(select_seeds, "--select-seeds") if select_seeds is not None else None
+    sco = parse_seeds(score_seeds, "--score-seeds") if score_seeds is not None else None
+    written = build_report(folder, estimator=estimator, out=out, select_seeds=sel, score_seeds=sco)
     for p in written:
         typer.echo(str(p))

@@ -7,6 +7,19 @@ its value and ``± 0`` is not invented (``n=1`` is shown instead).
 
 ``deletion: none`` keeps everything, which is random deletion with alpha = 1: the alpha tables
 count such runs in the alpha = 1 column (a grid that has both gets both, pooled by seed).
+
+Comparisons (deletion against alpha = 1, a strategy against random) are made only between runs of
+the same environment, training protocol and policy, paired by seed, and their verdicts come from
+a paired bootstrap interval (:mod:`.stats`), never from the sign of a mean. The best alpha < 1 is
+chosen on the selection seeds and scored on the other seeds only (held-out selection), so the
+choice never sees the runs it is scored on. Files written before training protocols existed
+(no ``config.train_protocol``) count as ``early-stopping``.
+
+Two gaps are shown side by side: the paper's (``(J* - J_pi) / |J*|``, max over a set's contexts)
+and the normalised gap (``(J* - J_pi) / (J* - J_random)``, the shortfall as a share of what the
+true context gains over random actions). A file without ``normalised_gap`` has it recomputed from
+its per-context ``eval`` list and the policy's ``j_star.json`` ``j_random`` table where both exist
+(and the artifact's J* was the one the run used); otherwise it is ``—``.
 """
 
 from __future__ import annotations
@@ -21,11 +34,15 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ForgetfulError
+from .stats import HELPS, HURTS, NO_DIFF, Interval, paired_interval
 
 DASH = "—"
 ESTIMATOR_ORDER = ("mlp-wide", "mlp-narrow", "lstm", "gru")
 STRATEGY_ORDER = ("stale", "random", "uniform")
-PLOTS = ("gap_vs_alpha.png", "store_by_origin_round.png", "val_loss.png")
+PLOTS = ("gap_vs_alpha.png", "store_by_origin_round.png", "val_loss.png", "deployment_loss.png")
+LEGACY_PROTOCOL = "early-stopping"  # what a file without config.train_protocol was trained under
+DEFAULT_SELECT_SEEDS = (0, 1, 2)
+METRICS = {"gap": "paper's gap", "norm": "normalised gap"}
 
 
 @dataclass(frozen=True)
@@ -46,10 +63,23 @@ class Entry:
     baseline_mean_gap: float | None
     rounds: tuple[dict, ...]
     path: Path
+    protocol: str = LEGACY_PROTOCOL
+    policy_digest: str = ""
+    gap_per_set: tuple[float, ...] = ()
+    norm_gap: float | None = None
+    norm_per_set: tuple[float, ...] = ()
+    baseline_norm_gap: float | None = None
+    norm_source: str = ""  # "file", "recomputed" or why it is missing
+    matched_uniform: bool = False  # uniform sized to random's expected survivors (files with a protocol)
 
     @property
     def envkey(self) -> str:
         return f"{self.env} ({','.join(self.features)})"
+
+    @property
+    def cell(self) -> tuple[str, str, str]:
+        """What must be equal for two runs to be compared: environment, protocol, policy."""
+        return (self.envkey, self.protocol, self.policy_digest)
 
     @property
     def alpha_key(self) -> float:
@@ -60,6 +90,12 @@ class Entry:
     def as_random(self) -> bool:
         return self.deletion in ("random", "none")
 
+    def value(self, metric: str) -> float | None:
+        return self.gap if metric == "gap" else self.norm_gap
+
+    def per_set(self, metric: str) -> tuple[float, ...]:
+        return self.gap_per_set if metric == "gap" else self.norm_per_set
+
 
 def _num(x) -> float | None:
     try:
@@ -67,6 +103,113 @@ def _num(x) -> float | None:
     except (TypeError, ValueError):
         return None
     return v if math.isfinite(v) else None
+
+
+# -- the normalised gap ---------------------------------------------------------------------------
+
+def normalised_gap(j_star, j_pi, j_random) -> dict:
+    """``{"mean", "std", "per_set"}``: per set max over contexts of (J* - J_pi) / (J* - J_random);
+    mean and population std over sets. Raises ``ValueError`` where J* does not exceed J_random
+    (the share is undefined there)."""
+    js, jp, jr = (np.atleast_2d(np.asarray(x, dtype=np.float64)) for x in (j_star, j_pi, j_random))
+    if not (js.shape == jp.shape == jr.shape) or js.size == 0:
+        raise ValueError(f"J*, J_pi, J_random shapes {js.shape}, {jp.shape}, {jr.shape} must match and be non-empty")
+    den = js - jr
+    if np.any(den <= 0):
+        s, c = np.argwhere(den <= 0)[0]
+        raise ValueError(f"J* does not exceed J_random at set {s}, context {c}")
+    per = ((js - jp) / den).max(axis=1)
+    return {"mean": float(per.mean()), "std": float(per.std(ddof=0)), "per_set": [float(x) for x in per]}
+
+
+_JSTAR_CACHE: dict[str, dict | None] = {}
+
+
+def _j_star_table(d: dict) -> tuple[dict | None, str]:
+    """The policy's ``j_star.json`` (the run's own artifact folder, else the shipped one)."""
+    from ..policy.shipped import shipped_policy_dir
+
+    c = d["config"]
+    cands = []
+    pdir = (d.get("policy") or {}).get("dir")
+    if pdir:
+        cands.append(Path(pdir))
+    try:
+        cands.append(shipped_policy_dir(c["env"], c["features"]))
+    except (ForgetfulError, KeyError, ValueError):
+        pass
+    for p in cands:
+        f = p / "j_star.json"
+        key = str(f)
+        if key not in _JSTAR_CACHE:
+            try:
+                _JSTAR_CACHE[key] = json.loads(f.read_text())
+            except (OSError, ValueError):
+                _JSTAR_CACHE[key] = None
+        if _JSTAR_CACHE[key] is not None:
+            return _JSTAR_CACHE[key], key
+    return None, "no j_star.json"
+
+
+def _artifact_baseline(d: dict, data: dict) -> dict | None:
+    """The default context's normalised gap from the artifact alone (its J*, J_default, J_random at
+    the first ``contexts_per_set`` contexts), valid only where the run used the artifact's J* and
+    J_default (``eval_protocol.j_star_from_artifact``)."""
+    proto = d.get("eval_protocol") or {}
+    m = proto.get("contexts_per_set")
+    if not proto.get("j_star_from_artifact") or not m or "j_default" not in data:
+        return None
+    try:
+        return normalised_gap([r[:m] for r in data["j_star"]], [r[:m] for r in data["j_default"]],
+                              [r[:m] for r in data["j_random"]])
+    except (ValueError, TypeError):
+        return None
+
+
+def recompute_normalised(d: dict) -> tuple[dict | None, dict | None, str]:
+    """(estimator's, default context's) normalised gap of a result without one, from its ``eval``
+    list and the policy's ``j_random`` table, or ``(None, None, why not)``.
+
+    The eval entries are the first ``eval_protocol.contexts_per_set`` contexts of each set, in
+    order; the artifact's table is used only if its J* at those contexts is the J* the run used
+    (else J_random would belong to another protocol)."""
+    ev = d.get("eval") or []
+    data, _ = _j_star_table(d)
+    if data is None or "j_random" not in data:
+        return None, None, "no j_random in the policy's j_star.json"
+    if not ev:
+        return None, _artifact_baseline(d, data), "no eval list in the file"
+    by_set: dict[int, list[dict]] = defaultdict(list)
+    for x in ev:
+        by_set[int(x["set"])].append(x)
+    js, jp, jd, jr = [], [], [], []
+    for si in sorted(by_set):
+        rows = by_set[si]
+        try:
+            ref_star = data["j_star"][si][:len(rows)]
+            ref_rand = data["j_random"][si][:len(rows)]
+        except (IndexError, KeyError, TypeError):
+            return None, None, f"j_star.json has no set {si}"
+        if len(ref_star) != len(rows) or not np.allclose([r["j_star"] for r in rows], ref_star, rtol=1e-9, atol=1e-9):
+            return None, None, "the run's J* is not the artifact's (another evaluation protocol)"
+        js.append([r["j_star"] for r in rows]), jp.append([r["j_pi"] for r in rows])
+        jd.append([r.get("j_default", float("nan")) for r in rows]), jr.append(ref_rand)
+    try:
+        est = normalised_gap(js, jp, jr)
+    except ValueError as e:
+        return None, None, str(e)
+    try:
+        base = normalised_gap(js, jd, jr) if np.all(np.isfinite(np.asarray(jd, dtype=float))) else None
+    except ValueError:
+        base = None
+    return est, base, "recomputed"
+
+
+def _per_set(x) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in (x or {}).get("per_set") or ())
+    except (TypeError, ValueError):
+        return ()
 
 
 def load_results(folder: str | Path) -> list[Entry]:
@@ -79,15 +222,25 @@ def load_results(folder: str | Path) -> list[Entry]:
         try:
             d = json.loads(p.read_text())
             c = d["config"]
+            base = d.get("baseline") or {}
+            ng, bng, src = d.get("normalised_gap"), base.get("normalised_gap"), "file"
+            if ng is None:
+                ng, bng, src = recompute_normalised(d)
+            protocol = str(c.get("train_protocol") or LEGACY_PROTOCOL)
             e = Entry(
                 run_id=str(d.get("run_id") or c.get("run_id") or p.parent.name), env=str(c["env"]),
                 features=tuple(c["features"]), estimator=str(c["estimator"]), deletion=str(c["deletion"]),
                 alpha=float(c["alpha"]), seed=int(c.get("seed", d.get("seed", 0))),
                 gap=float(d["robustness_gap"]["mean"]), gap_set_std=float(d["robustness_gap"].get("std", float("nan"))),
                 mean_gap=float(d["mean_gap"]["mean"]),
-                baseline_gap=_num((d.get("baseline") or {}).get("robustness_gap", {}).get("mean")),
-                baseline_mean_gap=_num((d.get("baseline") or {}).get("mean_gap", {}).get("mean")),
-                rounds=tuple(d.get("rounds") or ()), path=p)
+                baseline_gap=_num(base.get("robustness_gap", {}).get("mean")),
+                baseline_mean_gap=_num(base.get("mean_gap", {}).get("mean")),
+                rounds=tuple(d.get("rounds") or ()), path=p, protocol=protocol,
+                policy_digest=str((d.get("policy") or {}).get("digest") or ""),
+                gap_per_set=_per_set(d["robustness_gap"]),
+                norm_gap=_num((ng or {}).get("mean")), norm_per_set=_per_set(ng),
+                baseline_norm_gap=_num((bng or {}).get("mean")), norm_source=src,
+                matched_uniform="train_protocol" in c)
         except (OSError, ValueError, KeyError, TypeError):
             continue  # not a forgetful result (or half-written): a report reads what it can
         out.setdefault(e.run_id, e)
@@ -141,32 +294,34 @@ def _alpha_s(a: float) -> str:
 def main_table(entries: list[Entry]) -> str:
     groups: dict[tuple, list[Entry]] = defaultdict(list)
     for e in entries:
-        groups[(e.envkey, e.estimator, e.deletion, e.alpha if e.deletion != "none" else 1.0)].append(e)
-    envs = sorted({k[0] for k in groups})
-    ests = _order({k[1] for k in groups}, ESTIMATOR_ORDER)
+        groups[(_cell_label(e.cell), e.protocol, e.estimator, e.deletion, e.alpha if e.deletion != "none" else 1.0)].append(e)
+    envs = sorted({k[:2] for k in groups})
+    ests = _order({k[2] for k in groups}, ESTIMATOR_ORDER)
     rows = []
     for env in envs:
         for est in ests:
-            for k in sorted((k for k in groups if k[0] == env and k[1] == est), key=lambda k: (k[2], k[3])):
+            for k in sorted((k for k in groups if k[:2] == env and k[2] == est), key=lambda k: (k[3], k[4])):
                 g = groups[k]
-                rows.append([env, est, k[2], _alpha_s(k[3]), str(len(g)), fmt([e.gap for e in g]),
+                rows.append([env[0], env[1], est, k[3], _alpha_s(k[4]), str(len(g)), fmt([e.gap for e in g]),
                              _f(float(np.mean([e.gap_set_std for e in g]))), fmt([e.mean_gap for e in g]),
-                             fmt([e.baseline_gap for e in g])])
-    return _table(["environment", "estimator", "deletion", "alpha", "seeds", "robustness gap",
-                   "std over sets (mean)", "mean gap", "default-context gap"], rows)
+                             fmt([e.baseline_gap for e in g]), fmt([e.norm_gap for e in g]),
+                             fmt([e.baseline_norm_gap for e in g])])
+    return _table(["environment", "protocol", "estimator", "deletion", "alpha", "seeds", "robustness gap",
+                   "std over sets (mean)", "mean gap", "default-context gap", "normalised gap",
+                   "default-context normalised gap"], rows)
 
 
 def alpha_table(entries: list[Entry], estimator: str) -> str:
     sel = [e for e in entries if e.estimator == estimator and e.as_random]
     alphas = sorted({e.alpha_key for e in entries if e.as_random})  # columns even where this estimator has none
-    envs = sorted({e.envkey for e in entries})
+    cells = sorted({e.cell for e in entries})
     rows = []
-    for env in envs:
-        row = [env]
+    for cell in cells:
+        row = [_cell_label(cell), cell[1]]
         for a in alphas:
-            row.append(fmt([e.gap for e in sel if e.envkey == env and e.alpha_key == a]))
+            row.append(fmt([e.gap for e in sel if e.cell == cell and e.alpha_key == a]))
         rows.append(row)
-    return _table(["environment"] + [f"alpha {_alpha_s(a)}" for a in alphas], rows if alphas else [])
+    return _table(["environment", "protocol"] + [f"alpha {_alpha_s(a)}" for a in alphas], rows if alphas else [])
 
 
 def _by_seed_mean(es: list[Entry]) -> float | None:
@@ -174,65 +329,30 @@ def _by_seed_mean(es: list[Entry]) -> float | None:
     return s[0] if s else None
 
 
-def deletion_effect_table(entries: list[Entry]) -> tuple[str, dict]:
-    """Per estimator: per environment the best alpha < 1 (lowest mean gap over seeds, random
-    deletion) against alpha = 1, then both averaged over the environments that have both."""
-    rows, data = [], {}
-    envs = sorted({e.envkey for e in entries})
-    for est in _order({e.estimator for e in entries}, ESTIMATOR_ORDER):
-        best_vals, one_vals, chosen = [], [], []
-        for env in envs:
-            sel = [e for e in entries if e.estimator == est and e.envkey == env and e.as_random]
-            one = _by_seed_mean([e for e in sel if e.alpha_key == 1.0])
-            cands = {a: _by_seed_mean([e for e in sel if e.alpha_key == a]) for a in {e.alpha_key for e in sel} if a < 1}
-            cands = {a: v for a, v in cands.items() if v is not None}
-            if one is None or not cands:
-                continue
-            a_best = min(cands, key=cands.get)
-            best_vals.append(cands[a_best]), one_vals.append(one), chosen.append(f"{env.split(' ')[0]} {_alpha_s(a_best)}")
-        if best_vals:
-            b, o = float(np.mean(best_vals)), float(np.mean(one_vals))
-            data[est] = {"best_alpha_lt1": b, "alpha1": o, "envs": len(best_vals)}
-            rows.append([est, _f(b), _f(o), _f(b - o), str(len(best_vals)), ", ".join(chosen)])
-        else:
-            rows.append([est, DASH, DASH, DASH, "0", DASH])
-    return _table(["estimator", "best alpha < 1", "alpha = 1", "difference", "environments", "best alpha per env"],
-                  rows), data
-
-
 def strategy_table(entries: list[Entry]) -> str:
     """stale / random / uniform at the alphas where stale or uniform ran, averaged over environments
-    (an environment counts in a row only if it has all three strategies there)."""
+    of one protocol (an environment counts in a row only if it has all three strategies there).
+    Descriptive only (the paper's layout); the verdicts are in the paired table."""
     rows = []
     alphas = sorted({e.alpha for e in entries if e.deletion in ("stale", "uniform")})
-    for est in _order({e.estimator for e in entries}, ESTIMATOR_ORDER):
-        for a in alphas:
-            per = {s: [] for s in STRATEGY_ORDER}
-            envs_used = []
-            for env in sorted({e.envkey for e in entries}):
-                means = {s: _by_seed_mean([e for e in entries if e.estimator == est and e.envkey == env and
-                                            e.deletion == s and abs(e.alpha - a) < 1e-9]) for s in STRATEGY_ORDER}
-                if all(v is not None for v in means.values()):
-                    for s in STRATEGY_ORDER:
-                        per[s].append(means[s])
-                    envs_used.append(env.split(" ")[0])
-            cells = [_f(float(np.mean(per[s]))) if per[s] else DASH for s in STRATEGY_ORDER]
-            rows.append([est, _alpha_s(a)] + cells + [str(len(envs_used)), ", ".join(envs_used) or DASH])
-    return _table(["estimator", "alpha", "stale", "random", "uniform", "environments", "which"], rows)
-
-
-def strategy_detail_table(entries: list[Entry]) -> str:
-    """The same per environment, mean ± std over seeds."""
-    rows = []
-    alphas = sorted({e.alpha for e in entries if e.deletion in ("stale", "uniform")})
-    for env in sorted({e.envkey for e in entries}):
-        for est in _order({e.estimator for e in entries}, ESTIMATOR_ORDER):
+    for proto in sorted({e.protocol for e in entries}):
+        mine = [e for e in entries if e.protocol == proto]
+        for est in _order({e.estimator for e in mine}, ESTIMATOR_ORDER):
             for a in alphas:
-                cells = [fmt([e.gap for e in entries if e.estimator == est and e.envkey == env and e.deletion == s
-                              and abs(e.alpha - a) < 1e-9]) for s in STRATEGY_ORDER]
-                if any(c != DASH for c in cells):
-                    rows.append([env, est, _alpha_s(a)] + cells)
-    return _table(["environment", "estimator", "alpha", "stale", "random", "uniform"], rows)
+                per = {s: [] for s in STRATEGY_ORDER}
+                envs_used = []
+                for cell in sorted({e.cell for e in mine}):
+                    means = {s: _by_seed_mean([e for e in mine if e.estimator == est and e.cell == cell and
+                                                e.deletion == s and abs(e.alpha - a) < 1e-9]) for s in STRATEGY_ORDER}
+                    if all(v is not None for v in means.values()):
+                        for s in STRATEGY_ORDER:
+                            per[s].append(means[s])
+                        envs_used.append(cell[0].split(" ")[0])
+                if not envs_used:
+                    continue
+                vals = [_f(float(np.mean(per[s]))) for s in STRATEGY_ORDER]
+                rows.append([proto, est, _alpha_s(a)] + vals + [str(len(envs_used)), ", ".join(envs_used)])
+    return _table(["protocol", "estimator", "alpha", "stale", "random", "uniform", "environments", "which"], rows)
 
 
 def size_table(input_dim: int = 23, output_dim: int = 2) -> str:
@@ -240,6 +360,278 @@ def size_table(input_dim: int = 23, output_dim: int = 2) -> str:
 
     rows = [[r["name"], f"{r['params']:,}", f"{r['macs']:,}"] for r in describe(input_dim, output_dim)]
     return _table(["estimator", "parameters", "multiply-accumulates per step"], rows)
+
+
+# -- seeds: which select, which score -----------------------------------------------------------
+
+@dataclass(frozen=True)
+class SeedSplit:
+    """Selection seeds (the best alpha < 1 is chosen on them) and scoring seeds (the choice is
+    scored on them, paired with alpha = 1); disjoint by construction. ``note`` says why a default
+    split is impossible (too few seeds in the results); an explicit bad split is an error instead."""
+
+    select: tuple[int, ...]
+    score: tuple[int, ...]
+    note: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return bool(self.select) and bool(self.score)
+
+    def describe(self) -> str:
+        return (f"selection seeds {', '.join(map(str, self.select)) or DASH}; "
+                f"scoring seeds {', '.join(map(str, self.score)) or DASH}")
+
+
+def parse_seeds(text: str, flag: str) -> tuple[int, ...]:
+    """``"0,1,2"`` -> ``(0, 1, 2)``; anything else is a one-line error naming ``flag`` and the value."""
+    parts = [p.strip() for p in str(text).split(",")]
+    if not str(text).strip() or any(not p for p in parts):
+        raise ForgetfulError(f"{flag} {text!r} is empty or has an empty item; give seeds like 0,1,2")
+    out = []
+    for p in parts:
+        try:
+            out.append(int(p))
+        except ValueError:
+            raise ForgetfulError(f"{flag} {text!r}: {p!r} is not a seed (an integer)") from None
+    if len(set(out)) != len(out):
+        raise ForgetfulError(f"{flag} {text!r} names a seed twice")
+    return tuple(out)
+
+
+def seed_split(entries: list[Entry], select: tuple[int, ...] | None = None,
+               score: tuple[int, ...] | None = None) -> SeedSplit:
+    """The split the report uses. Explicit seeds must exist in the results and must not overlap;
+    the default is selection 0-2 (those present) and scoring on every other seed present."""
+    present = sorted({e.seed for e in entries})
+    have = ", ".join(map(str, present)) or "none"
+    for flag, seeds in (("--select-seeds", select), ("--score-seeds", score)):
+        if seeds is not None:
+            if not seeds:
+                raise ForgetfulError(f"{flag} is empty; give at least one seed")
+            missing = [s for s in seeds if s not in present]
+            if missing:
+                raise ForgetfulError(f"{flag} {','.join(map(str, seeds))}: no run in the results has seed "
+                                     f"{', '.join(map(str, missing))} (seeds present: {have})")
+    if select is not None and score is not None:
+        both = sorted(set(select) & set(score))
+        if both:
+            raise ForgetfulError(f"--select-seeds {','.join(map(str, select))} and --score-seeds "
+                                 f"{','.join(map(str, score))} overlap in seed {', '.join(map(str, both))}: "
+                                 "a seed used to choose alpha cannot score the choice")
+    if select is None and score is None:
+        sel = tuple(s for s in DEFAULT_SELECT_SEEDS if s in present)
+        sc = tuple(s for s in present if s not in sel)
+        note = "" if sel and sc else (f"no held-out split: the default selection seeds 0-2 leave "
+                                      f"{'no selection seed' if not sel else 'no seed to score on'} "
+                                      f"(seeds present: {have}); pass --select-seeds")
+        return SeedSplit(sel, sc, note)
+    if select is None:
+        select = tuple(s for s in present if s not in score)
+    if score is None:
+        score = tuple(s for s in present if s not in select)
+    if not select:
+        raise ForgetfulError(f"--score-seeds {','.join(map(str, score))} leaves no seed to select on (seeds present: {have})")
+    if not score:
+        raise ForgetfulError(f"--select-seeds {','.join(map(str, select))} leaves no seed to score on (seeds present: {have})")
+    return SeedSplit(tuple(select), tuple(score))
+
+
+# -- comparisons --------------------------------------------------------------------------------
+
+def _cell_label(cell: tuple[str, str, str]) -> str:
+    env, _, digest = cell
+    return env + (f" · policy {digest[:8]}" if digest else "")
+
+
+def _by_seed(es: list[Entry], metric: str) -> dict[int, float]:
+    """seed -> the metric (mean over duplicates of a seed, e.g. ``none`` beside random alpha 1)."""
+    acc: dict[int, list[float]] = defaultdict(list)
+    for e in es:
+        v = e.value(metric)
+        if v is not None and math.isfinite(v):
+            acc[e.seed].append(v)
+    return {s: float(np.mean(v)) for s, v in acc.items()}
+
+
+def _sets_by_seed(es: list[Entry], metric: str) -> dict[int, tuple[float, ...]]:
+    out: dict[int, tuple[float, ...]] = {}
+    for e in sorted(es, key=lambda e: e.run_id):
+        if e.per_set(metric) and e.seed not in out:
+            out[e.seed] = e.per_set(metric)
+    return out
+
+
+def _pairs(a: dict, b: dict, seeds) -> tuple[list[float], list[float]]:
+    keys = [s for s in seeds if s in a and s in b]
+    return [a[s] for s in keys], [b[s] for s in keys]
+
+
+def _set_pairs(a: dict, b: dict, seeds) -> tuple[list[float], list[float]]:
+    xa, xb = [], []
+    for s in seeds:
+        if s in a and s in b and len(a[s]) == len(b[s]):
+            xa += list(a[s])
+            xb += list(b[s])
+    return xa, xb
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """Deletion against alpha = 1 in one cell and estimator, for one metric: the alpha chosen on
+    the selection seeds and the paired interval of (chosen - alpha 1) on the scoring seeds only."""
+
+    cell: tuple[str, str, str]
+    estimator: str
+    metric: str
+    alpha: float | None
+    insample_alpha: float | None
+    alpha1_mean: float | None
+    chosen_mean: float | None
+    by_seed: Interval
+    by_set: Interval
+    diffs: tuple[float, ...] = ()  # chosen - alpha 1 per scoring seed (the pooled table's units)
+
+
+def _choose(cands: dict[float, dict[int, float]], seeds) -> float | None:
+    means = {a: np.mean([v[s] for s in seeds if s in v]) for a, v in cands.items() if any(s in v for s in seeds)}
+    return min(means, key=lambda a: (means[a], a)) if means else None
+
+
+def held_out(entries: list[Entry], split: SeedSplit, metric: str = "gap") -> list[HeldOut]:
+    """Per (cell, estimator) of random-deletion runs with alpha = 1 and some alpha < 1."""
+    out = []
+    cells = sorted({e.cell for e in entries if e.as_random})
+    for cell in cells:
+        sel = [e for e in entries if e.cell == cell and e.as_random]
+        for est in _order({e.estimator for e in sel}, ESTIMATOR_ORDER):
+            mine = [e for e in sel if e.estimator == est]
+            one = _by_seed([e for e in mine if e.alpha_key == 1.0], metric)
+            cands = {a: _by_seed([e for e in mine if e.alpha_key == a], metric)
+                     for a in sorted({e.alpha_key for e in mine}) if a < 1}
+            cands = {a: v for a, v in cands.items() if v}
+            if not one or not cands:
+                continue
+            insample = _choose(cands, sorted({s for v in cands.values() for s in v}))
+            a = _choose(cands, split.select) if split.ok else None
+            if a is None:
+                empty = Interval(float("nan"), float("nan"), float("nan"), 0)
+                out.append(HeldOut(cell, est, metric, None, insample, None, None, empty, empty))
+                continue
+            x, y = _pairs(one, cands[a], split.score)
+            sa = _sets_by_seed([e for e in mine if e.alpha_key == 1.0], metric)
+            sb = _sets_by_seed([e for e in mine if e.alpha_key == a], metric)
+            xs, ys = _set_pairs(sa, sb, split.score)
+            out.append(HeldOut(cell, est, metric, a, insample,
+                               float(np.mean(x)) if x else None, float(np.mean(y)) if y else None,
+                               paired_interval(x, y), paired_interval(xs, ys),
+                               tuple(float(q - p) for p, q in zip(x, y))))
+    return out
+
+
+def held_out_table(rows: list[HeldOut]) -> str:
+    body = []
+    for r in rows:
+        body.append([_cell_label(r.cell), r.cell[1], r.estimator,
+                     _alpha_s(r.alpha) if r.alpha is not None else DASH,
+                     _alpha_s(r.insample_alpha) if r.insample_alpha is not None else DASH,
+                     _f(r.alpha1_mean, 3), _f(r.chosen_mean, 3), r.by_seed.text(), r.by_seed.label if r.alpha is not None else DASH,
+                     r.by_set.text(), r.by_set.label if r.alpha is not None else DASH])
+    return _table(["environment", "protocol", "estimator", "alpha chosen (selection seeds)", "in-sample choice (all seeds)",
+                   "alpha = 1 (scoring seeds)", "chosen alpha (scoring seeds)", "difference [95% CI], unit: seed",
+                   "verdict (seeds)", "difference [95% CI], unit: set x seed", "verdict (sets)"], body)
+
+
+def pooled_table(rows: list[HeldOut]) -> str:
+    """Per protocol and estimator, the held-out differences of every environment pooled: the unit
+    resampled is an (environment, scoring seed) pair."""
+    groups: dict[tuple[str, str], list[HeldOut]] = defaultdict(list)
+    for r in rows:
+        if r.alpha is not None and r.diffs:
+            groups[(r.cell[1], r.estimator)].append(r)
+    body = []
+    rank = {e: i for i, e in enumerate(ESTIMATOR_ORDER)}
+    for (proto, est) in sorted(groups, key=lambda k: (k[0], rank.get(k[1], len(rank)), k[1])):
+        rs = groups[(proto, est)]
+        d = [x for r in rs for x in r.diffs]
+        iv = paired_interval(np.zeros(len(d)), d)
+        body.append([proto, est, str(len(rs)), str(len(d)), iv.text(), iv.label])
+    return _table(["protocol", "estimator", "environments", "units (environment x scoring seed)",
+                   "difference [95% CI]", "verdict"], body)
+
+
+@dataclass(frozen=True)
+class StrategyDiff:
+    """A strategy against random deletion at the same alpha, paired by seed (every seed: no choice
+    is made, so none is held out)."""
+
+    cell: tuple[str, str, str]
+    estimator: str
+    alpha: float
+    strategy: str
+    metric: str
+    random_mean: float | None
+    strategy_mean: float | None
+    by_seed: Interval
+    data_ratio: float | None  # trained trajectories summed over rounds, strategy / random, mean over seeds
+    matched: bool | None  # uniform only: sized to random's expected survivors
+    last_ratio: float | None = None  # the same in the last round (the set the evaluated estimator saw last)
+
+
+def _trained(e: Entry, last: bool = False) -> float | None:
+    rs = sorted(e.rounds, key=lambda r: r.get("round", 0))
+    v = [_num(r.get("trained_trajectories")) for r in (rs[-1:] if last else rs)]
+    return float(sum(v)) if v and all(x is not None for x in v) else None
+
+
+def _ratio(a: list[Entry], b: list[Entry], seeds, last: bool) -> float | None:
+    """mean over seeds of trained(b) / trained(a) (first run of each seed)."""
+    out = []
+    for sd in seeds:
+        ta = [_trained(e, last) for e in a if e.seed == sd]
+        tb = [_trained(e, last) for e in b if e.seed == sd]
+        if ta and tb and ta[0] and tb[0] is not None:
+            out.append(tb[0] / ta[0])
+    return float(np.mean(out)) if out else None
+
+
+def strategy_diffs(entries: list[Entry], metric: str = "gap") -> list[StrategyDiff]:
+    out = []
+    for cell in sorted({e.cell for e in entries}):
+        here = [e for e in entries if e.cell == cell]
+        for est in _order({e.estimator for e in here}, ESTIMATOR_ORDER):
+            for a in sorted({e.alpha for e in here if e.estimator == est and e.deletion in ("stale", "uniform")}):
+                rnd = [e for e in here if e.estimator == est and e.deletion == "random" and abs(e.alpha - a) < 1e-9]
+                r_by = _by_seed(rnd, metric)
+                for s in ("stale", "uniform"):
+                    es = [e for e in here if e.estimator == est and e.deletion == s and abs(e.alpha - a) < 1e-9]
+                    if not es:
+                        continue
+                    s_by = _by_seed(es, metric)
+                    seeds = sorted(set(r_by) & set(s_by))
+                    x, y = _pairs(r_by, s_by, seeds)
+                    both = sorted({e.seed for e in rnd} & {e.seed for e in es})
+                    out.append(StrategyDiff(cell, est, a, s, metric, float(np.mean(x)) if x else None,
+                                            float(np.mean(y)) if y else None, paired_interval(x, y),
+                                            _ratio(rnd, es, both, False),
+                                            all(e.matched_uniform for e in es) if s == "uniform" else None,
+                                            _ratio(rnd, es, both, True)))
+    return out
+
+
+def strategy_diff_table(rows: list[StrategyDiff]) -> str:
+    body = []
+    for r in rows:
+        data = (DASH if r.data_ratio is None or r.last_ratio is None else
+                f"{100 * (r.last_ratio - 1):+.0f}% / {100 * (r.data_ratio - 1):+.0f}%")
+        if r.strategy == "uniform":
+            data += " (matched)" if r.matched else " (unmatched)"
+        body.append([_cell_label(r.cell), r.cell[1], r.estimator, _alpha_s(r.alpha), r.strategy,
+                     str(r.by_seed.n), _f(r.random_mean, 3), _f(r.strategy_mean, 3), r.by_seed.text(),
+                     r.by_seed.label if r.by_seed.n else DASH, data])
+    return _table(["environment", "protocol", "estimator", "alpha", "strategy", "seeds", "random", "strategy",
+                   "strategy - random [95% CI], unit: seed", "verdict",
+                   "trained trajectories vs random: last round / all rounds"], body)
 
 
 # -- plots --------------------------------------------------------------------------------------
@@ -376,48 +768,147 @@ def plot_val_loss(entries: list[Entry], path: Path) -> None:
     plt.close(fig)
 
 
+def plot_deployment_loss(entries: list[Entry], path: Path) -> None:
+    """Deployment loss (phi_i's MSE on fresh trajectories collected with phi_i in the loop, never
+    trained on) against round, one line per alpha of random deletion (mean over seeds), one panel
+    per (environment, protocol, estimator) whose files carry it."""
+    plt = _plt()
+    sel = [e for e in entries if e.as_random and any(_num(r.get("deployment_loss")) is not None for r in e.rounds)]
+    panels = sorted({(e.cell, e.estimator) for e in sel},
+                    key=lambda k: (k[0], ESTIMATOR_ORDER.index(k[1]) if k[1] in ESTIMATOR_ORDER else 99, k[1]))
+    if not panels:
+        fig, ax = plt.subplots(figsize=(5, 3))
+        _empty(ax, "no deployment_loss in these results\n(the runs predate it)")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        return
+    ncol = min(4, len(panels))
+    nrow = math.ceil(len(panels) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.0 * ncol, 3.2 * nrow), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    for ax, (cell, est) in zip(axes.flat, panels):
+        mine = [e for e in sel if e.cell == cell and e.estimator == est]
+        for a in sorted({e.alpha_key for e in mine}):
+            per: dict[int, list[float]] = defaultdict(list)
+            for e in (x for x in mine if x.alpha_key == a):
+                for r in e.rounds:
+                    v = _num(r.get("deployment_loss"))
+                    if v is not None:
+                        per[int(r["round"])].append(v)
+            if per:
+                x = sorted(per)
+                ax.plot(x, [np.mean(per[k]) for k in x], marker="o", label=f"alpha {_alpha_s(a)}")
+        _integer_x(ax)
+        ax.set_yscale("log"), ax.set_xlabel("round i"), ax.set_ylabel("deployment MSE of phi_i")
+        ax.set_title(f"{cell[0].split(' ')[0]} · {est} · {cell[1]}", fontsize=9)
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 # -- the report ---------------------------------------------------------------------------------
 
-def build_report(folder: str | Path, estimator: str = "lstm", out: str | Path | None = None) -> list[Path]:
-    """Write ``tables.md`` and the plots of every result under ``folder``; returns the paths written."""
+def _norm_note(entries: list[Entry]) -> str:
+    n_file = sum(e.norm_source == "file" for e in entries)
+    n_re = sum(e.norm_source == "recomputed" for e in entries)
+    missing = defaultdict(int)
+    for e in entries:
+        if e.norm_source not in ("file", "recomputed"):
+            missing[e.norm_source] += 1
+    txt = f"Normalised gap: from the file in {n_file} runs, recomputed from `eval` and `j_random` in {n_re}"
+    if missing:
+        txt += "; missing in " + ", ".join(f"{n} ({why})" for why, n in sorted(missing.items()))
+    return txt + "."
+
+
+def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "lstm", title: str = "") -> str:
+    """Every table of the report as one Markdown document (what ``tables.md`` holds)."""
+    seeds = sorted({e.seed for e in entries})
+    protos = sorted({e.protocol for e in entries})
+    unmatched = sorted({e.cell[0].split(" ")[0] for e in entries if e.deletion == "uniform" and not e.matched_uniform})
+    parts = [
+        f"# forgetful report: {title}",
+        f"{len(entries)} runs; environments: {', '.join(sorted({e.envkey for e in entries})) or DASH}; "
+        f"training protocols: {', '.join(protos) or DASH}; seeds: {', '.join(map(str, seeds)) or DASH}. "
+        "Cells: mean ± std over seeds of each run's figure (the mean over its evaluation sets); `—`: no runs. "
+        + _norm_note(entries),
+        "## Robustness gap per environment, estimator, deletion and alpha",
+        main_table(entries),
+        f"## Alpha tuning ({estimator}, random deletion; `none` counts as alpha 1)",
+        alpha_table(entries, estimator),
+    ]
+    head = (f"Held-out selection: {split.describe()}. The best alpha < 1 is the lowest mean over the "
+            "selection seeds (of the same gap as the table); it is scored on the scoring seeds only, "
+            "paired by seed with alpha = 1 (difference = chosen - alpha 1; negative: deletion lowered the "
+            "gap). 95% paired percentile bootstrap (scipy.stats.bootstrap, 9,999 resamples, seed 0). "
+            "Verdicts come from the interval only. Primary unit: the run seed (independent runs). "
+            "Secondary unit: (scoring seed, evaluation set) pairs: the sets of one run share one "
+            "estimator, so they are not independent and that interval is narrower than the evidence "
+            "warrants; read it as a sensitivity check, never alone. The in-sample column is the choice "
+            "the old report made (all seeds), shown to see whether holding seeds out changes it.")
+    if split.ok and len(split.score) <= 3:
+        head += (f" **Only {len(split.score)} scoring seed(s)**: a percentile interval over "
+                 f"{len(split.score)} pairs spans about their range, so 'helps' or 'hurts' by seed means only "
+                 "that every scoring seed agrees in sign; 'no detectable difference' is the expected verdict "
+                 "for all but consistent effects.")
+    if not split.ok:
+        head += " " + split.note + "."
+    for metric, name in METRICS.items():
+        rows = held_out(entries, split, metric)
+        parts += [f"## Effect of deletion, held out ({name}): best alpha < 1 against alpha = 1 (random deletion)",
+                  head, held_out_table(rows),
+                  f"### Pooled over environments ({name})",
+                  "Unit resampled: an (environment, scoring seed) difference, each environment's alpha "
+                  "chosen on its own selection seeds. Environments differ in scale (the paper's gap on "
+                  "LunarLander is ten times the others'), so the paper's-gap pool is dominated by the "
+                  "largest; the normalised gap is comparable across environments.",
+                  pooled_table(rows)]
+    strat_head = ("Paired by seed over every seed that has both runs (no alpha is chosen here, so no "
+                  "seed is held out); difference = strategy - random at the same alpha, 95% paired "
+                  "percentile bootstrap, verdict from the interval. 'trained trajectories vs random': "
+                  "trajectories the learner was handed in the last round (the set the evaluated estimator "
+                  "finished on) and summed over all rounds, against random's at the same seed, mean over seeds.")
+    if unmatched:
+        strat_head += (f" Uniform in {', '.join(unmatched)} is **unmatched**: those files predate the "
+                       "matched uniform (it sampled a fraction alpha of everything collected, so it saw "
+                       "more data than random).")
+    parts += ["## Deletion strategies, paired against random (paper's gap)", strat_head,
+              strategy_diff_table(strategy_diffs(entries, "gap")),
+              "## Deletion strategies, paired against random (normalised gap)",
+              strategy_diff_table(strategy_diffs(entries, "norm")),
+              "## Deletion strategies (mean over environments that have all three; descriptive)",
+              strategy_table(entries),
+              "## Estimator sizes (input 23, output 2)",
+              size_table(23, 2),
+              "## Plots",
+              "\n".join(f"![{p}]({p})" for p in PLOTS)]
+    return "\n\n".join(parts) + "\n"
+
+
+def build_report(folder: str | Path, estimator: str = "lstm", out: str | Path | None = None,
+                 select_seeds: tuple[int, ...] | None = None, score_seeds: tuple[int, ...] | None = None) -> list[Path]:
+    """Write ``tables.md`` and the plots of every result under ``folder``; returns the paths written.
+
+    ``select_seeds`` / ``score_seeds``: the held-out split (default: select on 0-2, score on the
+    rest); explicit seeds absent from the results, or overlapping, are a ForgetfulError."""
     from ..estimator.models import ARCHITECTURES
 
     if estimator not in ARCHITECTURES:
         raise ForgetfulError(f"--estimator {estimator!r} is unknown; valid: {', '.join(ARCHITECTURES)}")
     entries = load_results(folder)
+    split = seed_split(entries, select_seeds, score_seeds)
     dest = Path(out) if out is not None else Path(folder)
     dest.mkdir(parents=True, exist_ok=True)
-    effect, _ = deletion_effect_table(entries)
-    seeds = sorted({e.seed for e in entries})
-    parts = [
-        f"# forgetful report: {Path(folder)}",
-        f"{len(entries)} runs; environments: {', '.join(sorted({e.envkey for e in entries})) or DASH}; "
-        f"seeds: {', '.join(map(str, seeds)) or DASH}. Cells: mean ± std over seeds of each run's figure "
-        "(the mean over its evaluation sets); `—`: no runs.",
-        "## Robustness gap per environment, estimator, deletion and alpha",
-        main_table(entries),
-        f"## Alpha tuning ({estimator}, random deletion; `none` counts as alpha 1)",
-        alpha_table(entries, estimator),
-        "## Effect of deletion: best alpha < 1 against alpha = 1 (random deletion, mean over environments)",
-        "Best alpha chosen per environment by the lowest mean over seeds (an optimistic choice: it is "
-        "selected on the same evaluation it is scored on).",
-        effect,
-        "## Deletion strategies (mean over environments that have all three)",
-        strategy_table(entries),
-        "### Per environment",
-        strategy_detail_table(entries),
-        "## Estimator sizes (input 23, output 2)",
-        size_table(23, 2),
-        "## Plots",
-        "\n".join(f"![{p}]({p})" for p in PLOTS),
-    ]
     written = [dest / "tables.md"]
     tmp = dest / "tables.md.tmp"
-    tmp.write_text("\n\n".join(parts) + "\n")
+    tmp.write_text(report_markdown(entries, split, estimator, str(Path(folder))))
     os.replace(tmp, dest / "tables.md")
     plot_gap_vs_alpha(entries, dest / PLOTS[0])
     plot_store_by_origin(entries, estimator, dest / PLOTS[1])
     plot_val_loss(entries, dest / PLOTS[2])
+    plot_deployment_loss(entries, dest / PLOTS[3])
     written += [dest / p for p in PLOTS]
     return written
 
@@ -437,5 +928,6 @@ def export_results(src: str | Path, dst: str | Path, keep_eval: bool = False) ->
     return written
 
 
-__all__ = ["Entry", "build_report", "export_results", "load_results", "fmt", "main_table", "alpha_table",
-           "deletion_effect_table", "strategy_table", "size_table"]
+__all__ = ["Entry", "HeldOut", "SeedSplit", "StrategyDiff", "build_report", "export_results", "load_results", "fmt",
+           "held_out", "held_out_table", "main_table", "alpha_table", "normalised_gap", "parse_seeds",
+           "recompute_normalised", "report_markdown", "seed_split", "strategy_diffs", "strategy_table", "size_table"]

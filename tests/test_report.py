@@ -15,8 +15,9 @@ from forgetful.errors import ForgetfulError
 from forgetful.experiments.report import PLOTS, build_report, export_results, fmt, load_results
 
 DATA = Path(__file__).parent / "data" / "report-tiny"
-SECTIONS = ["## Robustness gap per environment", "## Alpha tuning (lstm", "## Effect of deletion",
-            "## Deletion strategies", "## Estimator sizes (input 23, output 2)", "## Plots"]
+SECTIONS = ["## Robustness gap per environment", "## Alpha tuning (lstm",
+            "## Effect of deletion, held out (paper's gap)", "## Effect of deletion, held out (normalised gap)",
+            "## Deletion strategies, paired against random", "## Estimator sizes (input 23, output 2)", "## Plots"]
 
 
 def _png(p: Path) -> bool:
@@ -71,7 +72,9 @@ def test_missing_cells_show_a_dash(tmp_path) -> None:
     md = (folder / "tables.md").read_text()
     alpha_sec = md.split("## Alpha tuning")[1].split("##")[0]
     assert "alpha 0.5" in alpha_sec and "—" in alpha_sec  # mlp-narrow has no alpha 0.5 run
-    assert "| lstm | — | — | — | 0 | — |" in md  # no alpha = 1 run for lstm: no effect row
+    held = md.split("## Effect of deletion, held out (paper's gap)")[1].split("###")[0]
+    assert "| — | — | — | — | — | — | — | — | — | — | — |" in held  # no cell has both alpha = 1 and alpha < 1
+    assert "no held-out split" in held  # seeds 0 and 1 only: the default split has no scoring seed
     assert all(p.exists() for p in written) and len(written) == 1 + len(PLOTS)
 
 
@@ -95,3 +98,196 @@ def test_export_drops_eval_and_keeps_what_report_reads(tmp_path) -> None:
     out = json.loads(p.read_text())
     assert "eval" not in out and out["robustness_gap"] == d["robustness_gap"] and out["rounds"] == d["rounds"]
     assert load_results(tmp_path / "dst")[0].gap == d["robustness_gap"]["mean"]
+
+
+# -- held-out selection, intervals, the normalised gap: planted results ---------------------------
+
+def _plant(root: Path, env: str = "pendulum", features=("g", "l"), estimator: str = "lstm", deletion: str = "random",
+           alpha: float = 1.0, seed: int = 0, gap: float = 1.0, per_set=None, protocol: str | None = None,
+           **extra) -> Path:
+    """A minimal result.json with exactly the keys the report reads (plus ``extra``)."""
+    cfg = {"env": env, "features": list(features), "estimator": estimator, "deletion": deletion,
+           "alpha": alpha, "seed": seed}
+    if protocol is not None:
+        cfg["train_protocol"] = protocol
+    rid = f"{env}-{estimator}-{deletion}-a{alpha:g}-s{seed}-{protocol or 'old'}"
+    ps = list(per_set) if per_set is not None else [gap] * 5
+    d = {"config": cfg, "run_id": rid, "policy": {"dir": "", "algo": None},
+         "robustness_gap": {"mean": gap, "std": 0.0, "per_set": ps},
+         "mean_gap": {"mean": gap / 2, "std": 0.0, "per_set": [gap / 2] * len(ps)},
+         "baseline": {"robustness_gap": {"mean": 9.0}, "mean_gap": {"mean": 4.0}}, "rounds": []}
+    d.update(extra)
+    p = root / "runs" / rid / "result.json"
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(d))
+    return p
+
+
+# seed -> gap. Selection seeds 0-2 favour alpha 0.5; seeds 3-4 make alpha 0.8 best over all seeds.
+PLANT = {1.0: [1.0, 1.0, 1.0, 1.0, 1.0],
+         0.5: [0.70, 0.70, 0.70, 0.90, 0.95],
+         0.8: [0.95, 0.95, 0.95, 0.10, 0.10]}
+
+
+def _plant_grid(root: Path, values=PLANT, **kw) -> None:
+    for a, gaps in values.items():
+        for s, g in enumerate(gaps):
+            _plant(root, alpha=a, seed=s, gap=g, **kw)
+
+
+def test_held_out_selection_never_scores_a_selection_seed(tmp_path) -> None:
+    from forgetful.experiments.report import held_out, seed_split
+
+    _plant_grid(tmp_path)
+    es = load_results(tmp_path)
+    split = seed_split(es)
+    assert (split.select, split.score) == ((0, 1, 2), (3, 4))
+    [r] = held_out(es, split, "gap")
+    # in-sample (all seeds): 0.8 has mean 0.61 < 0.5's 0.79; on seeds 0-2 alone 0.5 wins (0.70 < 0.95)
+    assert r.insample_alpha == 0.8 and r.alpha == 0.5
+    # scored on seeds 3 and 4 only, paired with alpha 1 there
+    assert r.by_seed.n == 2 and r.chosen_mean == pytest.approx((0.90 + 0.95) / 2) and r.alpha1_mean == 1.0
+    assert r.diffs == pytest.approx((0.90 - 1.0, 0.95 - 1.0))
+    assert r.by_set.n == 2 * 5  # (scoring seed, set) pairs
+    # changing only the selection seeds' alpha = 1 and chosen-alpha runs (keeping the choice) leaves
+    # the scored difference as it was; changing a scoring seed never moves the choice
+    moved = {1.0: [5.0, 7.0, 9.0, 1.0, 1.0], 0.5: [0.1, 0.2, 0.3, 0.90, 0.95], 0.8: PLANT[0.8]}
+    _plant_grid(tmp_path / "b", moved)
+    [rb] = held_out(load_results(tmp_path / "b"), split, "gap")
+    assert rb.alpha == 0.5 and rb.by_seed == r.by_seed
+    scoring_moved = {1.0: PLANT[1.0], 0.5: [0.70, 0.70, 0.70, 50.0, 60.0], 0.8: PLANT[0.8]}
+    _plant_grid(tmp_path / "c", scoring_moved)
+    [rc] = held_out(load_results(tmp_path / "c"), split, "gap")
+    assert rc.alpha == 0.5 and rc.insample_alpha == 0.8 and rc.by_seed.mean == pytest.approx(54.0)
+    # another split through the public flags: choose on 3,4, score on 0-2 -> alpha 0.8 is chosen
+    [rs] = held_out(es, seed_split(es, (3, 4), None), "gap")
+    assert rs.alpha == 0.8 and rs.by_seed.n == 3 and rs.chosen_mean == pytest.approx(0.95)
+
+
+def test_verdicts_come_from_the_interval_not_the_mean(tmp_path) -> None:
+    from forgetful.experiments.report import held_out, seed_split
+    from forgetful.experiments.stats import HELPS, HURTS, NO_DIFF, paired_interval
+
+    # alpha 0.5 chosen on seeds 0-2; on seeds 3, 4 it is +1.0 and -0.2 from alpha 1: mean +0.4 > 0,
+    # interval [-0.2, +1.0] holds 0
+    _plant_grid(tmp_path, {1.0: [1, 1, 1, 1, 1], 0.5: [0.5, 0.5, 0.5, 2.0, 0.8]})
+    es = load_results(tmp_path)
+    [r] = held_out(es, seed_split(es), "gap")
+    assert r.by_seed.mean == pytest.approx(0.4) and r.by_seed.low <= 0 <= r.by_seed.high
+    assert r.by_seed.label == NO_DIFF
+    build_report(tmp_path)
+    md = (tmp_path / "tables.md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| pendulum (g,l) | early-stopping | lstm | 0.5 |"))
+    assert "| +0.400 [-0.200, +1.000] | no detectable difference |" in row and "| helps |" not in row
+    assert "Only 2 scoring seed(s)" in md and "selection seeds 0, 1, 2; scoring seeds 3, 4" in md
+    # an interval wholly below / above 0, and too few pairs
+    assert paired_interval([1, 1, 1], [0.5, 0.6, 0.7]).label == HELPS
+    assert paired_interval([1, 1, 1], [1.5, 1.6, 1.1]).label == HURTS
+    assert paired_interval([1], [0]).label.startswith("too few pairs")
+    # seeded: the same input gives the same interval
+    assert paired_interval([1, 2, 3, 4], [1.5, 1.0, 3.5, 3.0]) == paired_interval([1, 2, 3, 4], [1.5, 1.0, 3.5, 3.0])
+
+
+def test_comparisons_never_mix_protocols(tmp_path) -> None:
+    from forgetful.experiments.report import held_out, seed_split, strategy_diffs
+
+    for s in range(5):
+        _plant(tmp_path, alpha=1.0, seed=s, gap=1.0, protocol="fixed-steps")
+        _plant(tmp_path, alpha=0.5, seed=s, gap=0.5)  # no train_protocol: an old, early-stopping file
+        _plant(tmp_path, deletion="uniform", alpha=0.5, seed=s, gap=0.4, protocol="fixed-steps")
+    es = load_results(tmp_path)
+    assert {e.protocol for e in es} == {"fixed-steps", "early-stopping"}
+    assert held_out(es, seed_split(es), "gap") == []  # alpha 1 and alpha 0.5 never share a protocol
+    [d] = strategy_diffs(es, "gap")
+    assert d.cell[1] == "fixed-steps" and d.by_seed.n == 0 and d.matched is True
+
+
+def _policy_dir(root: Path) -> Path:
+    """A j_star.json with 2 sets x 3 contexts (the runs below use the first 2 of each)."""
+    d = root / "policy"
+    d.mkdir(parents=True)
+    (d / "j_star.json").write_text(json.dumps({
+        "episodes": 10, "seed": 0, "sets": [100, 101],
+        "j_star": [[-100.0, -150.0, -120.0], [-110.0, -90.0, -130.0]],
+        "j_default": [[-300.0, -160.0, -125.0], [-200.0, -95.0, -140.0]],
+        "j_random": [[-1000.0, -1200.0, -900.0], [-800.0, -1100.0, -700.0]]}))
+    return d
+
+
+def test_normalised_gap_recomputed_from_eval_and_j_random(tmp_path) -> None:
+    pdir = _policy_dir(tmp_path)
+    table = json.loads((pdir / "j_star.json").read_text())
+    j_pi = [[-130.0, -151.0], [-200.0, -100.0]]
+    ev = [{"set": s, "context": {"g": 10.0}, "j_star": table["j_star"][s][i], "j_pi": j_pi[s][i],
+           "j_default": table["j_default"][s][i]} for s in range(2) for i in range(2)]
+    _plant(tmp_path / "res", seed=0, gap=0.5, eval=ev, policy={"dir": str(pdir), "algo": "sac"},
+           eval_protocol={"sets": 2, "contexts_per_set": 2, "episodes": 10, "seed": 0, "j_star_from_artifact": True})
+
+    def share(js, jp, jr):  # this test's own arithmetic
+        per = [max((js[s][i] - jp[s][i]) / (js[s][i] - jr[s][i]) for i in range(2)) for s in range(2)]
+        return sum(per) / 2, per
+
+    want, want_sets = share(table["j_star"], j_pi, table["j_random"])
+    base, _ = share(table["j_star"], table["j_default"], table["j_random"])
+    [e] = load_results(tmp_path / "res")
+    assert e.norm_source == "recomputed"
+    assert e.norm_gap == pytest.approx(want, rel=1e-12) and e.norm_per_set == pytest.approx(want_sets, rel=1e-12)
+    assert e.baseline_norm_gap == pytest.approx(base, rel=1e-12)
+    assert want == pytest.approx(((30 / 900) + (90 / 690)) / 2)  # hand check of the arithmetic itself
+
+    # a file that carries normalised_gap is read as written, not recomputed
+    _plant(tmp_path / "file", seed=0, gap=0.5, eval=ev, policy={"dir": str(pdir)},
+           normalised_gap={"mean": 0.123, "std": 0.0, "per_set": [0.123]},
+           baseline={"robustness_gap": {"mean": 9.0}, "mean_gap": {"mean": 4.0},
+                     "normalised_gap": {"mean": 0.456, "std": 0.0, "per_set": [0.456]}})
+    [f] = load_results(tmp_path / "file")
+    assert (f.norm_gap, f.baseline_norm_gap, f.norm_source) == (0.123, 0.456, "file")
+
+    # a run whose J* is not the artifact's (another protocol) is not recomputed against its J_random
+    bad = [dict(x, j_star=x["j_star"] - 1.0) for x in ev]
+    _plant(tmp_path / "other", seed=0, gap=0.5, eval=bad, policy={"dir": str(pdir)})
+    [o] = load_results(tmp_path / "other")
+    assert o.norm_gap is None and "not the artifact's" in o.norm_source
+    # and the report prints the recomputed figure beside the paper's gap
+    build_report(tmp_path / "res")
+    assert f"{want:.2f} (n=1)" in (tmp_path / "res" / "tables.md").read_text()
+
+
+def test_select_seeds_bad_input_one_line_exit_2(tmp_path) -> None:
+    _plant_grid(tmp_path)
+    from forgetful.experiments.report import parse_seeds, seed_split
+
+    es = load_results(tmp_path)
+    with pytest.raises(ForgetfulError, match="leaves no seed to score on"):
+        seed_split(es, (0, 1, 2, 3, 4), None)
+    with pytest.raises(ForgetfulError, match="empty"):
+        parse_seeds("", "--select-seeds")
+    with pytest.raises(ForgetfulError, match="twice"):
+        parse_seeds("1,1", "--select-seeds")
+    with pytest.raises(ForgetfulError, match="leaves no seed to select on"):
+        seed_split(es, None, (0, 1, 2, 3, 4))
+    # through the command line (each process imports the package: three calls)
+    for args, needle in ((["--select-seeds", "9"], "has seed 9"),
+                         (["--select-seeds", "0,1", "--score-seeds", "1,3"], "overlap in seed 1"),
+                         (["--select-seeds", "x"], "'x'")):
+        p = subprocess.run([sys.executable, "-m", "forgetful.cli", "report", str(tmp_path), *args],
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2, (args, p.stderr)
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0] and "--s" in lines[0], (args, p.stderr)
+    assert not (tmp_path / "tables.md").exists()
+
+
+def test_deployment_loss_plot_drawn_when_files_carry_it(tmp_path) -> None:
+    from forgetful.experiments.report import plot_deployment_loss
+
+    for a in (0.5, 1.0):
+        for s in range(2):
+            rounds = [{"round": i, "deployment_loss": 0.1 * i * a + 0.01 * s, "loss_by_origin_round": {"1": 0.1}}
+                      for i in (1, 2, 3)]
+            _plant(tmp_path, alpha=a, seed=s, rounds=rounds, protocol="fixed-steps")
+    es = load_results(tmp_path)
+    plot_deployment_loss(es, tmp_path / "with.png")
+    plot_deployment_loss(load_results(DATA), tmp_path / "without.png")  # the tiny runs predate it
+    assert _png(tmp_path / "with.png") and _png(tmp_path / "without.png")
+    assert (tmp_path / "with.png").read_bytes() != (tmp_path / "without.png").read_bytes()

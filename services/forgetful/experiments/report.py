@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ForgetfulError
-from .stats import HELPS, HURTS, NO_DIFF, Interval, paired_interval
+from .stats import Interval, paired_interval
 
 DASH = "—"
 ESTIMATOR_ORDER = ("mlp-wide", "mlp-narrow", "lstm", "gru")
@@ -820,7 +820,10 @@ def _norm_note(entries: list[Entry]) -> str:
     txt = f"Normalised gap: from the file in {n_file} runs, recomputed from `eval` and `j_random` in {n_re}"
     if missing:
         txt += "; missing in " + ", ".join(f"{n} ({why})" for why, n in sorted(missing.items()))
-    return txt + "."
+    n_base = sum(e.baseline_norm_gap is not None for e in entries)
+    return txt + (f". Default-context normalised gap in {n_base} runs (from the artifact's J*, J_default and "
+                  "J_random where the file has no eval list; `—` where J* does not exceed J_random at some "
+                  "context, so the share is undefined).")
 
 
 def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "lstm", title: str = "") -> str:
@@ -841,8 +844,8 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
     ]
     head = (f"Held-out selection: {split.describe()}. The best alpha < 1 is the lowest mean over the "
             "selection seeds (of the same gap as the table); it is scored on the scoring seeds only, "
-            "paired by seed with alpha = 1 (difference = chosen - alpha 1; negative: deletion lowered the "
-            "gap). 95% paired percentile bootstrap (scipy.stats.bootstrap, 9,999 resamples, seed 0). "
+            "paired by seed with alpha = 1 (difference = chosen - alpha 1; 'helps': the whole interval "
+            "is below 0, deletion lowered the gap; 'hurts': wholly above 0). 95% paired percentile bootstrap (scipy.stats.bootstrap, 9,999 resamples, seed 0). "
             "Verdicts come from the interval only. Primary unit: the run seed (independent runs). "
             "Secondary unit: (scoring seed, evaluation set) pairs: the sets of one run share one "
             "estimator, so they are not independent and that interval is narrower than the evidence "
@@ -867,7 +870,8 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
                   pooled_table(rows)]
     strat_head = ("Paired by seed over every seed that has both runs (no alpha is chosen here, so no "
                   "seed is held out); difference = strategy - random at the same alpha, 95% paired "
-                  "percentile bootstrap, verdict from the interval. 'trained trajectories vs random': "
+                  "percentile bootstrap, verdict from the interval ('helps': the strategy's gap is lower "
+                  "than random's over the whole interval). 'trained trajectories vs random': "
                   "trajectories the learner was handed in the last round (the set the evaluated estimator "
                   "finished on) and summed over all rounds, against random's at the same seed, mean over seeds.")
     if unmatched:

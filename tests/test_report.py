@@ -291,3 +291,32 @@ def test_deployment_loss_plot_drawn_when_files_carry_it(tmp_path) -> None:
     plot_deployment_loss(load_results(DATA), tmp_path / "without.png")  # the tiny runs predate it
     assert _png(tmp_path / "with.png") and _png(tmp_path / "without.png")
     assert (tmp_path / "with.png").read_bytes() != (tmp_path / "without.png").read_bytes()
+
+
+def test_docs_results_tables_match_the_report() -> None:
+    """docs/results.md's re-derived rows are the report's own output on the committed files."""
+    from forgetful.experiments.report import report_markdown, seed_split
+
+    root = Path(__file__).resolve().parent.parent
+    es = load_results(root / "docs" / "results")
+    md = report_markdown(es, seed_split(es), "lstm", "docs/results")
+    doc = (root / "docs" / "results.md").read_text()
+    mine = set(md.splitlines())
+    rows = [line for line in doc.splitlines() if line.startswith("| ") and " | early-stopping | " in line]
+    assert len(rows) >= 3 * 4
+    for line in rows:
+        assert line in mine, line
+    # three cells named outright: a held-out verdict, a pooled interval, a strategy difference
+    cells = [("| pendulum (g,l) | early-stopping | lstm | 0.8 | 0.8 |", "+0.605 [+0.043, +1.167] | hurts"),
+             ("| early-stopping | mlp-wide | 4 | 8 |", "+0.640 [-0.020, +1.502] | no detectable difference"),
+             ("| lunarlander (GRAVITY_X,GRAVITY_Y) | early-stopping | lstm | 0.8 | uniform | 5 |",
+              "-1.725 [-2.758, -0.640] | helps | +5% / -1% (unmatched)")]
+    for prefix, cell in cells:
+        [in_doc] = [line for line in doc.splitlines() if line.startswith(prefix)]
+        [in_report] = [line for line in md.splitlines() if line.startswith(prefix)]
+        assert cell in in_doc and in_doc == in_report, prefix
+    # the default-context normalised gaps quoted in the text
+    for env, v in (("pendulum (g,l)", "0.70"), ("lunarlander (GRAVITY_X,GRAVITY_Y)", "0.66"),
+                   ("acrobot (LINK_MASS_1,LINK_LENGTH_1)", "0.01")):
+        row = next(line for line in md.splitlines() if line.startswith(f"| {env} | early-stopping | lstm | random | 1 |"))
+        assert row.endswith(f"| {v} ± 0.00 |") and f"| {v} |" in doc, env

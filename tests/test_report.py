@@ -320,3 +320,19 @@ def test_docs_results_tables_match_the_report() -> None:
                    ("acrobot (LINK_MASS_1,LINK_LENGTH_1)", "0.01")):
         row = next(line for line in md.splitlines() if line.startswith(f"| {env} | early-stopping | lstm | random | 1 |"))
         assert row.endswith(f"| {v} ± 0.00 |") and f"| {v} |" in doc, env
+
+
+def test_every_split_counts_verdicts_over_all_splits(tmp_path) -> None:
+    from forgetful.experiments.report import seed_split, split_sensitivity
+
+    # deletion lower than alpha 1 at every seed: every one of the C(5, 3) = 10 splits says helps
+    _plant_grid(tmp_path, {1.0: [1.0, 1.1, 0.9, 1.2, 1.0], 0.5: [0.5, 0.7, 0.4, 0.8, 0.6], 0.8: [2.0] * 5})
+    es = load_results(tmp_path)
+    table = split_sensitivity(es, seed_split(es), "gap")
+    assert "| pendulum (g,l) | early-stopping | lstm | 10 | 10 | 0 | 0 | 0.5: 10 |" in table
+    # the planted grid of the held-out test: the choice moves with the split
+    _plant_grid(tmp_path / "b")
+    es = load_results(tmp_path / "b")
+    row = next(line for line in split_sensitivity(es, seed_split(es), "gap").splitlines() if "lstm" in line)
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[3] == "10" and sum(map(int, cells[4:7])) == 10 and "0.5:" in cells[7] and "0.8:" in cells[7]

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ForgetfulError
-from .stats import Interval, paired_interval
+from .stats import HELPS, HURTS, NO_DIFF, Interval, paired_interval
 
 DASH = "—"
 ESTIMATOR_ORDER = ("mlp-wide", "mlp-narrow", "lstm", "gru")
@@ -560,6 +560,42 @@ def pooled_table(rows: list[HeldOut]) -> str:
                    "difference [95% CI]", "verdict"], body)
 
 
+MAX_SPLITS = 20
+
+
+def split_sensitivity(entries: list[Entry], split: SeedSplit, metric: str = "gap") -> str:
+    """The held-out verdict under every split of the seeds present into as many selection seeds as
+    ``split`` has and scoring seeds for the rest (at most ``MAX_SPLITS`` splits): how much a cell's
+    verdict depends on which seeds were held out. The splits reuse the same runs, so their counts
+    are not independent evidence; they are a robustness check of one split's verdict."""
+    from itertools import combinations
+
+    present = sorted({e.seed for e in entries})
+    k = len(split.select)
+    combos = list(combinations(present, k)) if split.ok and 0 < k < len(present) else []
+    if not combos or len(combos) > MAX_SPLITS:
+        return _table(["environment", "protocol", "estimator", "splits", "helps", "hurts",
+                       "no detectable difference", "alphas chosen"], [])
+    counts: dict[tuple, dict[str, int]] = {}
+    chosen: dict[tuple, dict[float, int]] = {}
+    for sel in combos:
+        sp = SeedSplit(tuple(sel), tuple(s for s in present if s not in sel))
+        for r in held_out(entries, sp, metric):
+            key = (r.cell, r.estimator)
+            c = counts.setdefault(key, defaultdict(int))
+            c[r.by_seed.label if r.alpha is not None else DASH] += 1
+            if r.alpha is not None:
+                chosen.setdefault(key, defaultdict(int))[r.alpha] += 1
+    body = []
+    for key, c in counts.items():
+        ch = chosen.get(key, {})
+        body.append([_cell_label(key[0]), key[0][1], key[1], str(sum(c.values())), str(c.get(HELPS, 0)),
+                     str(c.get(HURTS, 0)), str(c.get(NO_DIFF, 0)),
+                     ", ".join(f"{_alpha_s(a)}: {n}" for a, n in sorted(ch.items())) or DASH])
+    return _table(["environment", "protocol", "estimator", "splits", "helps", "hurts",
+                   "no detectable difference", "alphas chosen"], body)
+
+
 @dataclass(frozen=True)
 class StrategyDiff:
     """A strategy against random deletion at the same alpha, paired by seed (every seed: no choice
@@ -867,7 +903,13 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
                   "chosen on its own selection seeds. Environments differ in scale (the paper's gap on "
                   "LunarLander is ten times the others'), so the paper's-gap pool is dominated by the "
                   "largest; the normalised gap is comparable across environments.",
-                  pooled_table(rows)]
+                  pooled_table(rows),
+                  f"### Every split of the seeds ({name})",
+                  f"The same held-out verdict (unit: seed) under every way of choosing {len(split.select)} "
+                  "selection seeds from the seeds present, the rest scoring. The splits reuse the same runs, "
+                  "so the counts are not independent evidence: they show how much one split's verdict "
+                  "depends on which seeds were held out.",
+                  split_sensitivity(entries, split, metric)]
     strat_head = ("Paired by seed over every seed that has both runs (no alpha is chosen here, so no "
                   "seed is held out); difference = strategy - random at the same alpha, 95% paired "
                   "percentile bootstrap, verdict from the interval ('helps': the strategy's gap is lower "
@@ -934,4 +976,4 @@ def export_results(src: str | Path, dst: str | Path, keep_eval: bool = False) ->
 
 __all__ = ["Entry", "HeldOut", "SeedSplit", "StrategyDiff", "build_report", "export_results", "load_results", "fmt",
            "held_out", "held_out_table", "main_table", "alpha_table", "normalised_gap", "parse_seeds",
-           "recompute_normalised", "report_markdown", "seed_split", "strategy_diffs", "strategy_table", "size_table"]
+           "recompute_normalised", "report_markdown", "seed_split", "split_sensitivity", "strategy_diffs", "strategy_table", "size_table"]

@@ -279,18 +279,21 @@ def test_select_seeds_bad_input_one_line_exit_2(tmp_path) -> None:
 
 
 def test_deployment_loss_plot_drawn_when_files_carry_it(tmp_path) -> None:
-    from forgetful.experiments.report import plot_deployment_loss
+    from forgetful.experiments.report import plot_deployment_loss, plot_loss_by_origin
 
     for a in (0.5, 1.0):
         for s in range(2):
-            rounds = [{"round": i, "deployment_loss": 0.1 * i * a + 0.01 * s, "loss_by_origin_round": {"1": 0.1}}
+            rounds = [{"round": i, "deployment_loss": 0.1 * i * a + 0.01 * s,
+                       "loss_by_origin_round": {str(o): 0.05 * (i - o + 1) * a for o in range(1, i + 1)}}
                       for i in (1, 2, 3)]
             _plant(tmp_path, alpha=a, seed=s, rounds=rounds, protocol="fixed-steps")
     es = load_results(tmp_path)
-    plot_deployment_loss(es, tmp_path / "with.png")
-    plot_deployment_loss(load_results(DATA), tmp_path / "without.png")  # the tiny runs predate it
-    assert _png(tmp_path / "with.png") and _png(tmp_path / "without.png")
-    assert (tmp_path / "with.png").read_bytes() != (tmp_path / "without.png").read_bytes()
+    for plot in (plot_deployment_loss, plot_loss_by_origin):
+        plot(es, tmp_path / "with.png")
+        plot(load_results(DATA), tmp_path / "without.png")  # the tiny runs predate both keys
+        assert _png(tmp_path / "with.png") and _png(tmp_path / "without.png")
+        assert (tmp_path / "with.png").read_bytes() != (tmp_path / "without.png").read_bytes()
+    plot_deployment_loss(es, tmp_path / "deployment.png")
 
 
 def test_docs_results_tables_match_the_report() -> None:

@@ -39,7 +39,8 @@ from .stats import HELPS, HURTS, NO_DIFF, Interval, paired_interval
 DASH = "—"
 ESTIMATOR_ORDER = ("mlp-wide", "mlp-narrow", "lstm", "gru")
 STRATEGY_ORDER = ("stale", "random", "uniform")
-PLOTS = ("gap_vs_alpha.png", "store_by_origin_round.png", "val_loss.png", "deployment_loss.png")
+PLOTS = ("gap_vs_alpha.png", "store_by_origin_round.png", "val_loss.png", "deployment_loss.png",
+         "loss_by_origin_round.png")
 LEGACY_PROTOCOL = "early-stopping"  # what a file without config.train_protocol was trained under
 DEFAULT_SELECT_SEEDS = (0, 1, 2)
 METRICS = {"gap": "paper's gap", "norm": "normalised gap"}
@@ -809,9 +810,7 @@ def plot_deployment_loss(entries: list[Entry], path: Path) -> None:
     trained on) against round, one line per alpha of random deletion (mean over seeds), one panel
     per (environment, protocol, estimator) whose files carry it."""
     plt = _plt()
-    sel = [e for e in entries if e.as_random and any(_num(r.get("deployment_loss")) is not None for r in e.rounds)]
-    panels = sorted({(e.cell, e.estimator) for e in sel},
-                    key=lambda k: (k[0], ESTIMATOR_ORDER.index(k[1]) if k[1] in ESTIMATOR_ORDER else 99, k[1]))
+    sel, panels = _panels(entries, lambda r: _num(r.get("deployment_loss")) is not None)
     if not panels:
         fig, ax = plt.subplots(figsize=(5, 3))
         _empty(ax, "no deployment_loss in these results\n(the runs predate it)")
@@ -837,6 +836,50 @@ def plot_deployment_loss(entries: list[Entry], path: Path) -> None:
                 ax.plot(x, [np.mean(per[k]) for k in x], marker="o", label=f"alpha {_alpha_s(a)}")
         _integer_x(ax)
         ax.set_yscale("log"), ax.set_xlabel("round i"), ax.set_ylabel("deployment MSE of phi_i")
+        ax.set_title(f"{cell[0].split(' ')[0]} · {est} · {cell[1]}", fontsize=9)
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _panels(entries: list[Entry], has) -> tuple[list[Entry], list[tuple]]:
+    sel = [e for e in entries if e.as_random and any(has(r) for r in e.rounds)]
+    rank = {x: i for i, x in enumerate(ESTIMATOR_ORDER)}
+    return sel, sorted({(e.cell, e.estimator) for e in sel}, key=lambda k: (k[0], rank.get(k[1], len(rank)), k[1]))
+
+
+def plot_loss_by_origin(entries: list[Entry], path: Path) -> None:
+    """The last round's estimator, scored on each origin round's surviving trajectories
+    (``rounds[-1].loss_by_origin_round``), one line per alpha (mean over seeds): whether the
+    estimator the run ends with fits old rounds' data differently from recent rounds'."""
+    plt = _plt()
+    sel, panels = _panels(entries, lambda r: bool(r.get("loss_by_origin_round")))
+    if not panels:
+        fig, ax = plt.subplots(figsize=(5, 3))
+        _empty(ax, "no loss_by_origin_round in these results\n(the runs predate it)")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        return
+    ncol = min(4, len(panels))
+    fig, axes = plt.subplots(math.ceil(len(panels) / ncol), ncol, figsize=(4.0 * ncol, 3.2 * math.ceil(len(panels) / ncol)),
+                             squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    for ax, (cell, est) in zip(axes.flat, panels):
+        mine = [e for e in sel if e.cell == cell and e.estimator == est]
+        for a in sorted({e.alpha_key for e in mine}):
+            per: dict[int, list[float]] = defaultdict(list)
+            for e in (x for x in mine if x.alpha_key == a):
+                last = max(e.rounds, key=lambda r: r.get("round", 0))
+                for o, v in (last.get("loss_by_origin_round") or {}).items():
+                    if _num(v) is not None:
+                        per[int(o)].append(float(v))
+            if per:
+                x = sorted(per)
+                ax.plot(x, [np.mean(per[k]) for k in x], marker="o", label=f"alpha {_alpha_s(a)}")
+        _integer_x(ax)
+        ax.set_yscale("log"), ax.set_xlabel("origin round of the data"), ax.set_ylabel("MSE of the last estimator")
         ax.set_title(f"{cell[0].split(' ')[0]} · {est} · {cell[1]}", fontsize=9)
         ax.legend(fontsize=6)
     fig.tight_layout()
@@ -955,6 +998,7 @@ def build_report(folder: str | Path, estimator: str = "lstm", out: str | Path | 
     plot_store_by_origin(entries, estimator, dest / PLOTS[1])
     plot_val_loss(entries, dest / PLOTS[2])
     plot_deployment_loss(entries, dest / PLOTS[3])
+    plot_loss_by_origin(entries, dest / PLOTS[4])
     written += [dest / p for p in PLOTS]
     return written
 

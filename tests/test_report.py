@@ -17,7 +17,8 @@ from forgetful.experiments.report import PLOTS, build_report, export_results, fm
 DATA = Path(__file__).parent / "data" / "report-tiny"
 SECTIONS = ["## Robustness gap per environment", "## Alpha tuning (lstm",
             "## Effect of deletion, held out (paper's gap)", "## Effect of deletion, held out (normalised gap)",
-            "## Deletion strategies, paired against random", "## Estimator sizes (input 23, output 2)", "## Plots"]
+            "## Deletion strategies, paired against random", "## Training amount per round",
+            "## Estimator sizes (input 23, output 2)", "## Plots"]
 
 
 def _png(p: Path) -> bool:
@@ -296,6 +297,19 @@ def test_deployment_loss_plot_drawn_when_files_carry_it(tmp_path) -> None:
     plot_deployment_loss(es, tmp_path / "deployment.png")
 
 
+def test_training_table_reads_gradient_steps_and_epochs(tmp_path) -> None:
+    from forgetful.experiments.report import training_table
+
+    for a, steps in ((0.5, 200), (1.0, 200)):
+        _plant(tmp_path, alpha=a, seed=0, protocol="fixed-steps", rounds=[{"round": i, "gradient_steps": steps}
+                                                                          for i in (1, 2)])
+    _plant(tmp_path, alpha=0.5, seed=1, rounds=[{"round": 1, "epochs": 4}, {"round": 2, "epochs": 9}])
+    t = training_table(load_results(tmp_path))
+    assert "| fixed-steps | lstm | random | 0.5 | 1 | 200.0 (200-200) | — |" in t
+    assert "| fixed-steps | lstm | random | 1 | 1 | 200.0 (200-200) | — |" in t
+    assert "| early-stopping | lstm | random | 0.5 | 1 | — | 6.5 (4-9) |" in t
+
+
 def test_docs_results_tables_match_the_report() -> None:
     """docs/results.md's re-derived rows are the report's own output on the committed files."""
     from forgetful.experiments.report import report_markdown, seed_split
@@ -318,6 +332,10 @@ def test_docs_results_tables_match_the_report() -> None:
         [in_doc] = [line for line in doc.splitlines() if line.startswith(prefix)]
         [in_report] = [line for line in md.splitlines() if line.startswith(prefix)]
         assert cell in in_doc and in_doc == in_report, prefix
+    # the LSTM's epochs per round quoted in the text
+    ep = [next(line for line in md.splitlines() if line.startswith(f"| early-stopping | lstm | random | {a} | "))
+          .split(" | ")[-1].split(" ")[0] for a in ("0.5", "0.8", "0.9", "1")]
+    assert f"LSTM {', '.join(ep)} at alpha 0.5, 0.8, 0.9, 1" in " ".join(doc.split())
     # the default-context normalised gaps quoted in the text
     for env, v in (("pendulum (g,l)", "0.70"), ("lunarlander (GRAVITY_X,GRAVITY_Y)", "0.66"),
                    ("acrobot (LINK_MASS_1,LINK_LENGTH_1)", "0.01")):

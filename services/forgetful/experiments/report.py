@@ -356,6 +356,26 @@ def strategy_table(entries: list[Entry]) -> str:
     return _table(["protocol", "estimator", "alpha", "stale", "random", "uniform", "environments", "which"], rows)
 
 
+def training_table(entries: list[Entry]) -> str:
+    """How much training each (protocol, estimator, deletion, alpha) got: gradient steps per round
+    (``rounds[].gradient_steps``, recorded since the training protocols exist) and epochs per round,
+    mean and range over every run and round. Under ``fixed-steps`` the steps column must be one
+    number; under ``early-stopping`` it moves with the data held."""
+    groups: dict[tuple, list[Entry]] = defaultdict(list)
+    for e in entries:
+        groups[(e.protocol, e.estimator, e.deletion, e.alpha_key)].append(e)
+    rank = {x: i for i, x in enumerate(ESTIMATOR_ORDER)}
+    rows = []
+    for k in sorted(groups, key=lambda k: (k[0], rank.get(k[1], len(rank)), k[1], k[2], k[3])):
+        cols = []
+        for key in ("gradient_steps", "epochs"):
+            v = [x for e in groups[k] for r in e.rounds if (x := _num(r.get(key))) is not None]
+            cols.append(f"{np.mean(v):.1f} ({min(v):g}-{max(v):g})" if v else DASH)
+        rows.append([k[0], k[1], k[2], _alpha_s(k[3]), str(len(groups[k]))] + cols)
+    return _table(["protocol", "estimator", "deletion", "alpha", "runs", "gradient steps per round: mean (range)",
+                   "epochs per round: mean (range)"], rows)
+
+
 def size_table(input_dim: int = 23, output_dim: int = 2) -> str:
     from ..estimator.models import describe
 
@@ -969,6 +989,11 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
               strategy_diff_table(strategy_diffs(entries, "norm")),
               "## Deletion strategies (mean over environments that have all three; descriptive)",
               strategy_table(entries),
+              "## Training amount per round",
+              "Under `fixed-steps` every run of a comparison takes the same number of gradient steps; "
+              "`early-stopping` runs epochs over whatever the store holds, so their amount of training "
+              "moves with alpha (files from before the protocols record epochs, not steps).",
+              training_table(entries),
               "## Estimator sizes (input 23, output 2)",
               size_table(23, 2),
               "## Plots",
@@ -1020,4 +1045,4 @@ def export_results(src: str | Path, dst: str | Path, keep_eval: bool = False) ->
 
 __all__ = ["Entry", "HeldOut", "SeedSplit", "StrategyDiff", "build_report", "export_results", "load_results", "fmt",
            "held_out", "held_out_table", "main_table", "alpha_table", "normalised_gap", "parse_seeds",
-           "recompute_normalised", "report_markdown", "seed_split", "split_sensitivity", "strategy_diffs", "strategy_table", "size_table"]
+           "recompute_normalised", "report_markdown", "seed_split", "split_sensitivity", "training_table", "strategy_diffs", "strategy_table", "size_table"]

@@ -201,6 +201,13 @@ def test_comparisons_never_mix_protocols(tmp_path) -> None:
     assert held_out(es, seed_split(es), "gap") == []  # alpha 1 and alpha 0.5 never share a protocol
     [d] = strategy_diffs(es, "gap")
     assert d.cell[1] == "fixed-steps" and d.by_seed.n == 0 and d.matched is True
+    # nor policies: the same protocol, alpha 1 with one policy digest and alpha 0.5 with another
+    for s in range(5):
+        _plant(tmp_path / "p", alpha=1.0, seed=s, gap=1.0, protocol="fixed-steps", policy={"dir": "", "digest": "aaaa1111"})
+        _plant(tmp_path / "p", alpha=0.5, seed=s, gap=0.5, protocol="fixed-steps", policy={"dir": "", "digest": "bbbb2222"},
+               run_id=f"other-policy-{s}")
+    es = load_results(tmp_path / "p")
+    assert len(es) == 10 and held_out(es, seed_split(es), "gap") == []
 
 
 def _policy_dir(root: Path) -> Path:

@@ -166,3 +166,29 @@ def test_sweep_runs_in_parallel_survives_sigterm_and_resumes(tmp_path, ray_tmp) 
     res_after = json.loads((out / "runs" / victim / "result.json").read_text())
     assert res_after["rounds"] == res_before["rounds"]
     assert res_after["robustness_gap"]["mean"] == pytest.approx(res_before["robustness_gap"]["mean"])
+
+
+def test_estimate_prints_a_time_per_phase_and_runs_nothing(tmp_path) -> None:
+    from forgetful.store import connect, list_runs
+
+    cfg = _tiny_yaml(tmp_path / "tiny.yaml")
+    client, emb = connect()
+    try:
+        p = subprocess.run([sys.executable, "-m", "forgetful.cli", "sweep", str(cfg), "--estimate", "--json",
+                            "--redis", emb.url, "--out", str(tmp_path / "out")],
+                           capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr
+        est = json.loads(p.stdout)
+        assert est["runs"] == 3
+        assert set(est["seconds_by_phase"]) == {"collect", "train", "score", "evaluate"}
+        assert all(v > 0 for v in est["seconds_by_phase"].values()) and est["total_seconds"] > 0
+        assert est["total_seconds"] >= est["longest_run_seconds"] > 0
+        assert list(est["seconds_by_env"]) == ["pendulum"]
+        assert list_runs(client) == [] and client.dbsize() == 0  # nothing ran, nothing stored
+        assert not (tmp_path / "out").exists()
+        text = subprocess.run([sys.executable, "-m", "forgetful.cli", "sweep", str(cfg), "--estimate"],
+                              capture_output=True, text=True, timeout=300)
+        assert text.returncode == 0 and "total" in text.stdout and "collect" in text.stdout, text.stderr
+    finally:
+        client.close()
+        emb.stop()

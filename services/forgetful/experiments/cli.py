@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import os
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -11,13 +14,17 @@ from ..errors import ForgetfulError
 
 def sweep_cmd(
     config: Path = typer.Argument(..., help="Sweep YAML file (settings + grid; see docs/results.md)."),
-    out: Path = typer.Option(..., "--out", help="Sweep folder: runs/<run_id>/result.json, tables.md, plots."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Sweep folder: runs/<run_id>/result.json, tables.md, "
+                                       "plots (required unless --estimate)."),
     redis: str = typer.Option("", help="Redis URL shared by every run (default: an embedded server, AOF in DIR/redis)."),
     ray_address: str = typer.Option("", help="Ray cluster the runs join (default: a local cluster for the sweep)."),
     parallel: int = typer.Option(0, help="Runs at once (default: the file's 'parallel', else half the cores)."),
     keep_data: bool = typer.Option(False, help="Keep finished runs' trajectories in Redis."),
     report: bool = typer.Option(True, help="Write DIR/tables.md and plots at the end."),
     dry_run: bool = typer.Option(False, help="Validate and list the runs, run nothing."),
+    estimate: bool = typer.Option(False, help="Print the predicted wall time (per phase and environment) from a "
+                                  "cost model measured now on this machine, run nothing."),
+    as_json: bool = typer.Option(False, "--json", help="With --estimate: print one JSON object."),
 ) -> None:
     """Run a grid of runs in parallel on one Ray cluster and one Redis; resumable (run it again)."""
     from rich.console import Console
@@ -28,6 +35,24 @@ def sweep_cmd(
         raise ForgetfulError(f"--parallel {parallel} must be positive")
     spec = load_sweep(config)
     console = Console(stderr=True)
+    if estimate:
+        from .estimate import estimate as predict
+
+        pending = [c for c in spec.runs if out is None or not (out / "runs" / c.run_id / "result.json").exists()]
+        est = predict(pending, parallel or spec.parallel or max(1, (os.cpu_count() or 2) // 2))
+        if as_json:
+            typer.echo(json.dumps(est, indent=1))
+            return
+        typer.echo(f"{est['runs']} runs to do, {est['runs_at_once']} at once on {est['cores']} cores:")
+        for phase, sec in est["seconds_by_phase"].items():
+            typer.echo(f"  {phase:<9} {sec / 60:8.1f} min")
+        for env, sec in est["seconds_by_env"].items():
+            typer.echo(f"  [{env}] {sec / 60:8.1f} min")
+        typer.echo(f"  total     {est['total_seconds'] / 60:8.1f} min ({est['total_seconds'] / 3600:.2f} h; longest run "
+                   f"{est['longest_run_seconds'] / 60:.1f} min); not modelled: {est['not_modelled']}")
+        return
+    if out is None:
+        raise ForgetfulError("--out DIR is required (or --estimate)")
     if dry_run:
         for cfg in spec.runs:
             state = "finished" if (out / "runs" / cfg.run_id / "result.json").exists() else "to run"

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ForgetfulError
+from ..evaluate.gaps import normalised_gap
 from .stats import HELPS, HURTS, NO_DIFF, Interval, paired_interval
 
 DASH = "—"
@@ -108,21 +109,6 @@ def _num(x) -> float | None:
 
 # -- the normalised gap ---------------------------------------------------------------------------
 
-def normalised_gap(j_star, j_pi, j_random) -> dict:
-    """``{"mean", "std", "per_set"}``: per set max over contexts of (J* - J_pi) / (J* - J_random);
-    mean and population std over sets. Raises ``ValueError`` where J* does not exceed J_random
-    (the share is undefined there)."""
-    js, jp, jr = (np.atleast_2d(np.asarray(x, dtype=np.float64)) for x in (j_star, j_pi, j_random))
-    if not (js.shape == jp.shape == jr.shape) or js.size == 0:
-        raise ValueError(f"J*, J_pi, J_random shapes {js.shape}, {jp.shape}, {jr.shape} must match and be non-empty")
-    den = js - jr
-    if np.any(den <= 0):
-        s, c = np.argwhere(den <= 0)[0]
-        raise ValueError(f"J* does not exceed J_random at set {s}, context {c}")
-    per = ((js - jp) / den).max(axis=1)
-    return {"mean": float(per.mean()), "std": float(per.std(ddof=0)), "per_set": [float(x) for x in per]}
-
-
 _JSTAR_CACHE: dict[str, dict | None] = {}
 
 
@@ -163,7 +149,7 @@ def _artifact_baseline(d: dict, data: dict) -> dict | None:
     try:
         return normalised_gap([r[:m] for r in data["j_star"]], [r[:m] for r in data["j_default"]],
                               [r[:m] for r in data["j_random"]])
-    except (ValueError, TypeError):
+    except (ForgetfulError, ValueError, TypeError):
         return None
 
 
@@ -197,11 +183,11 @@ def recompute_normalised(d: dict) -> tuple[dict | None, dict | None, str]:
         jd.append([r.get("j_default", float("nan")) for r in rows]), jr.append(ref_rand)
     try:
         est = normalised_gap(js, jp, jr)
-    except ValueError as e:
+    except ForgetfulError as e:
         return None, None, str(e)
     try:
         base = normalised_gap(js, jd, jr) if np.all(np.isfinite(np.asarray(jd, dtype=float))) else None
-    except ValueError:
+    except ForgetfulError:
         base = None
     return est, base, "recomputed"
 

@@ -112,9 +112,22 @@ def _features(value, where: str):
     raise SweepConfigError(f"{where}: features={value!r} must be a feature set: a list of names or 'f1,f2'")
 
 
+def _alpha_set(value, where: str):
+    try:
+        if isinstance(value, str):
+            return tuple(float(v) for v in value.split(",") if v.strip())
+        if isinstance(value, (list, tuple)) and value and not any(isinstance(v, (list, tuple, bool)) for v in value):
+            return tuple(float(v) for v in value)
+    except ValueError:
+        pass
+    raise SweepConfigError(f"{where}: alpha_set={value!r} must be one set of alphas: a list of numbers or 'a1,a2'")
+
+
 def _scalar(key: str, value, where: str):
     if key == "features":
         return _features(value, where)
+    if key == "alpha_set":
+        return _alpha_set(value, where)
     if isinstance(value, (dict, list, tuple)) or value is None:
         raise SweepConfigError(f"{where}: {key}={value!r} must be a single value")
     return value
@@ -127,6 +140,10 @@ def _axis(key: str, value, where: str) -> list:
         if isinstance(value, list) and value and all(isinstance(v, str) for v in value):
             return [_features(v, where) for v in value]  # each string is one set: [g, "g,l"]
         return [_features(value, where)]
+    if key == "alpha_set":  # like features: a list of numbers is one set, a list of lists an axis
+        if isinstance(value, list) and value and all(isinstance(v, list) for v in value):
+            return [_alpha_set(v, where) for v in value]
+        return [_alpha_set(value, where)]
     if isinstance(value, list):
         if not value:
             raise SweepConfigError(f"{where}: {key} is an empty list")
@@ -175,7 +192,7 @@ def parse_sweep(data, source: str = "<sweep>", check_policies: bool = True) -> S
         keys = [k for k, _ in axes]
         for combo in itertools.product(*[vals for _, vals in axes]):
             d = {**base, **dict(zip(keys, combo))}
-            label = " ".join(f"{k}={v if not isinstance(v, tuple) else ','.join(v)}" for k, v in zip(keys, combo))
+            label = " ".join(f"{k}={v if not isinstance(v, tuple) else ','.join(map(str, v))}" for k, v in zip(keys, combo))
             try:
                 cfg = RunConfig(**d).validated()
                 cfg = replace(cfg, run_id=sweep_run_id(cfg)).validated()

@@ -109,7 +109,9 @@ def estimator_identity(run_id: str, env: str, features: tuple[str, ...], arch: s
 class RolloutWorker:
     """Collects trajectories for a run; see the module docstring for budget and determinism rules."""
 
-    def __init__(self, cfg: WorkerConfig, redis_url: str, train_contexts: np.ndarray):
+    def __init__(self, cfg: WorkerConfig, redis_url: str | None, train_contexts: np.ndarray):
+        """``redis_url`` None makes a detached worker (no store: it collects with ``store=False``
+        only and acts with weights given to :meth:`apply_weights`), as the sweep's cost model uses."""
         torch.set_num_threads(1)
         self.cfg = cfg
         self.spec = get_spec(cfg.env)
@@ -118,9 +120,11 @@ class RolloutWorker:
         if self.policy.env != cfg.env or tuple(self.policy.features) != self.features:
             raise WeightsError(f"policy {cfg.policy_dir} is for {self.policy.env} {self.policy.features}, "
                                f"not {cfg.env} {self.features}")
-        self.client, _ = connect(redis_url)
-        self.store = TrajectoryStore(self.client, cfg.run_id, seed=cfg.seed)
-        self.weights = WeightsTable(self.store)
+        self.client = self.store = self.weights = None
+        if redis_url is not None:
+            self.client, _ = connect(redis_url)
+            self.store = TrajectoryStore(self.client, cfg.run_id, seed=cfg.seed)
+            self.weights = WeightsTable(self.store)
         self.ident = estimator_identity(cfg.run_id, cfg.env, self.features, cfg.estimator, cfg.history,
                                         self.policy)
         self.model = build(self.ident.spec)
@@ -148,6 +152,10 @@ class RolloutWorker:
         return True
 
     def pull_weights(self, at_least: int = 0) -> int:
+        if self.weights is None:  # detached: only what apply_weights gave it
+            if self.version < at_least:
+                raise WeightsError(f"detached worker holds weights version {self.version}, not {at_least}")
+            return self.version
         latest = self.weights.latest_version()
         if latest < at_least:
             raise WeightsError(f"weights version {at_least} is not published (latest is {latest})")
@@ -166,6 +174,8 @@ class RolloutWorker:
         """
         t0 = time.perf_counter()
         cfg = self.cfg
+        if store and self.store is None:
+            raise WeightsError("a detached worker (no Redis) collects with store=False only")
         use_true = round_ == 1
         if not use_true:
             self.pull_weights(at_least=round_ - 1)
@@ -322,4 +332,5 @@ class RolloutWorker:
         try:
             self.venv.close()
         finally:
-            self.client.close()
+            if self.client is not None:
+                self.client.close()

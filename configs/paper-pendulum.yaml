@@ -1,0 +1,58 @@
+# Paper-scale reproduction on pendulum (g,l): the paper's 6 rounds x 20,000 steps and 5 evaluation
+# sets x 100 contexts x 10 episodes, 4 estimators x alpha {0.5, 0.8, 0.9, 1.0} x 5 seeds under the
+# fixed-steps protocol (equal gradient steps for every alpha and strategy).
+# Beside it, as the paper's strategy table and the two rules it does not have: stale, uniform
+# (matched to random's survivor count), age-weighted at alpha 0.8 and adaptive over {0.5, 0.8, 0.9, 1};
+# and the authors' own training protocol at every alpha, for comparison with the paper's numbers.
+# Blocks go seed by seed so that a sweep stopped early holds complete seeds; it resumes when started again:
+#   forgetful sweep configs/paper-pendulum.yaml --estimate     # predicted wall time first
+#   forgetful sweep configs/paper-pendulum.yaml --out docs/results/paper/pendulum
+name: paper-pendulum
+parallel: 2
+settings:
+  env: pendulum
+  features: g,l
+  rounds: 6
+  samples_per_round: 20000
+  eval_contexts_per_set: 0
+  eval_episodes: 10
+  train_protocol: fixed-steps
+  actors: 1
+grid:
+  - &random
+    seed: 0
+    estimator: [mlp-wide, mlp-narrow, lstm, gru]
+    deletion: random
+    alpha: [0.5, 0.8, 0.9, 1.0]
+  - &strategies
+    seed: 0
+    estimator: [mlp-wide, mlp-narrow, lstm, gru]
+    deletion: [stale, uniform, age-weighted]
+    alpha: 0.8
+  - &adaptive
+    seed: 0
+    estimator: [mlp-wide, mlp-narrow, lstm, gru]
+    deletion: adaptive
+    alpha_set: [0.5, 0.8, 0.9, 1.0]
+  - &authors
+    seed: 0
+    estimator: [mlp-wide, mlp-narrow, lstm, gru]
+    deletion: random
+    alpha: [0.5, 0.8, 0.9, 1.0]
+    train_protocol: authors
+  - {<<: *random, seed: 1}
+  - {<<: *strategies, seed: 1}
+  - {<<: *adaptive, seed: 1}
+  - {<<: *authors, seed: 1}
+  - {<<: *random, seed: 2}
+  - {<<: *strategies, seed: 2}
+  - {<<: *adaptive, seed: 2}
+  - {<<: *authors, seed: 2}
+  - {<<: *random, seed: 3}
+  - {<<: *strategies, seed: 3}
+  - {<<: *adaptive, seed: 3}
+  - {<<: *authors, seed: 3}
+  - {<<: *random, seed: 4}
+  - {<<: *strategies, seed: 4}
+  - {<<: *adaptive, seed: 4}
+  - {<<: *authors, seed: 4}

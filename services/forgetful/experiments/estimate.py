@@ -1,0 +1,172 @@
+"""The predicted wall time of a sweep, from a cost model measured on this machine before anything runs.
+
+For every distinct (environment, features, policy, estimator, protocol) of the grid, a few seconds
+of the real code are timed in this process, without Redis or Ray (a detached rollout worker):
+
+- acting: steps per second of K(phi(history)) over ``envs_per_actor`` copies (collection with the
+  estimator in the loop, ``store=False``), and the mean episode length it met;
+- training: seconds per gradient step of the run's protocol on those trajectories (a short
+  ``train_round``), and the windows per second of scoring the store (deployment loss and loss by
+  origin round read every stored window once per round);
+- evaluation: seconds per deterministic episode of the evaluation protocol, timed on one wave of
+  episodes as wide as a run's actor evaluates at once (J* and the baselines from the artifact
+  where the protocol matches its table; else three more passes).
+
+A run's phases are then its budgets divided by those rates: collection of ``rounds x
+samples_per_round`` steps over ``actors`` actors plus the deployment collection, ``rounds x
+train_steps`` gradient steps (the epochs protocols: their cap, so an upper bound), the stored
+windows scored each round (random deletion's expected survivors), and the evaluation episodes.
+The sweep's wall time is the work of all runs over the cores (``min(parallel, cores)`` runs at
+once, each busy on about one core), never less than its longest run. Not modelled (said in the
+output): start-up of a run's Ray actors and the store's writes and round boundaries (under 1% of a
+round in docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..runtime.config import RunConfig
+
+#: Steps timed per acting measurement and gradient steps per training measurement.
+ACT_STEPS = 2000
+TRAIN_STEPS = 40
+PHASES = ("collect", "train", "score", "evaluate")
+
+
+@dataclass(frozen=True)
+class Rates:
+    """What one measurement of an (environment, estimator, protocol) found."""
+
+    act_steps_per_second: float
+    mean_episode_steps: float
+    seconds_per_gradient_step: float
+    score_windows_per_second: float
+    eval_seconds_per_episode: float
+
+
+def _key(cfg: RunConfig) -> tuple:
+    return (cfg.env, cfg.features, cfg.policy_digest, cfg.estimator, cfg.history, cfg.envs_per_actor,
+            cfg.train_protocol, cfg.train_steps, cfg.actors, cfg.eval_episodes, cfg.eval_contexts_per_set)
+
+
+def measure(cfg: RunConfig) -> Rates:
+    """Time the real acting, training and scoring code for ``cfg`` (a few seconds)."""
+    import torch
+
+    from ..envs import get_spec, normalise
+    from ..estimator.training import loss_on, make_example, train_round
+    from ..estimator.weights import serialise
+    from ..policy import UniversalPolicy
+    from ..rollout.worker import RolloutWorker, WorkerConfig
+
+    policy_dir = cfg.policy_dir()
+    policy = UniversalPolicy.load(policy_dir)
+    worker = RolloutWorker(WorkerConfig(run_id="estimate", actor=0, env=cfg.env, features=cfg.features,
+                                        policy_dir=str(policy_dir), estimator=cfg.estimator, history=cfg.history,
+                                        num_envs=cfg.envs_per_actor, seed=cfg.seed), None,
+                           policy.train_contexts().values)
+    try:
+        worker.apply_weights(1, *serialise(worker.model, worker.ident, version=1, round_=1))
+        worker.collect(2, min(200, ACT_STEPS), store=False)  # warm-up: first calls allocate
+        rep = worker.collect(2, ACT_STEPS, store=False)
+    finally:
+        worker.close()
+    trajs = rep.kept
+    spec = get_spec(cfg.env)
+    ex = [make_example(worker.ident.layout, t.observations, t.actions,
+                       normalise(spec, cfg.features, t.context[None, :])[0]) for t in trajs]
+    model = worker.model
+    tcfg = cfg.train_config()
+    short = type(tcfg)(**{**tcfg.__dict__, "steps": TRAIN_STEPS})
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    train_round(model, worker.ident.spec.recurrent, ex, [], short, round_seed=0)
+    step_s = (time.perf_counter() - t0) / TRAIN_STEPS
+    t1 = time.perf_counter()
+    loss_on(model, worker.ident.spec.recurrent, ex)
+    score_rate = sum(len(e.x) for e in ex) / max(time.perf_counter() - t1, 1e-9)
+    full = [t for t in trajs if not t.truncated or t.terminated] or trajs
+    # one evaluation wave as wide as an actor's share of the protocol's episodes
+    from ..estimator.online import EstimatorProvider
+    from ..evaluate import evaluate_returns
+    from ..evaluate.returns import DEFAULT_BATCH
+
+    rows = np.concatenate([s.values for s in policy.eval_sets()])
+    slots = _eval_episodes(cfg, policy) // cfg.actors
+    width = max(1, min(DEFAULT_BATCH, slots))
+    k = min(len(rows), width)
+    episodes = max(1, width // k)
+    layout = worker.ident.layout
+    t2 = time.perf_counter()
+    evaluate_returns(policy, rows[:k], lambda c: EstimatorProvider(model, layout, len(c)), episodes, cfg.eval_seed,
+                     max_steps=policy.j_star_data().get("max_steps"))
+    per_episode = (time.perf_counter() - t2) / (k * episodes)
+    return Rates(act_steps_per_second=rep.steps / max(rep.seconds, 1e-9),
+                 mean_episode_steps=float(np.mean([t.steps for t in full])),
+                 seconds_per_gradient_step=step_s, score_windows_per_second=score_rate,
+                 eval_seconds_per_episode=per_episode)
+
+
+def _eval_episodes(cfg: RunConfig, policy) -> int:
+    """Deterministic episodes of the run's evaluation (J_pi; J*, J_default, J_random too when the
+    artifact's table was measured with other episodes or seed)."""
+    sets = policy.eval_sets()
+    per_set = min([len(s) for s in sets] + ([cfg.eval_contexts_per_set] if cfg.eval_contexts_per_set else []))
+    data = policy.j_star_data()
+    same = int(data["episodes"]) == cfg.eval_episodes and int(data["seed"]) == cfg.eval_seed
+    return len(sets) * per_set * cfg.eval_episodes * (1 if same else 4)
+
+
+def run_cost(cfg: RunConfig, rates: Rates) -> dict[str, float]:
+    """Seconds per phase of one run under the measured ``rates`` (see the module docstring)."""
+    from ..policy import UniversalPolicy
+
+    act = rates.act_steps_per_second
+    collect = (cfg.rounds * cfg.samples_per_round + cfg.deployment_steps) / (act * cfg.actors)
+    a = 1.0 if cfg.deletion in ("uniform", "none", "age-weighted") else cfg.alpha
+    # windows the store holds when round i trains (random deletion's expected survivors)
+    held = [sum(a ** (i - r) for r in range(1, i + 1)) * cfg.samples_per_round for i in range(1, cfg.rounds + 1)]
+    tcfg = cfg.train_config()
+    if tcfg.steps:
+        steps = cfg.rounds * tcfg.steps
+    else:  # epochs: every epoch up to the cap over the training split (an upper bound)
+        per_item = rates.mean_episode_steps if cfg.estimator in ("lstm", "gru") else 1.0  # trajectories or windows
+        steps = sum(tcfg.max_epochs * (1 - tcfg.val_fraction) * h / per_item / tcfg.batch_size for h in held)
+    train = steps * rates.seconds_per_gradient_step
+    if cfg.deletion == "adaptive":  # one more training per candidate alpha and round
+        train *= 1 + len(cfg.alpha_set or ())
+    score = 2 * sum(held) / rates.score_windows_per_second  # deployment loss + loss by origin round
+    policy = UniversalPolicy.load(cfg.policy_dir())
+    evaluate = _eval_episodes(cfg, policy) * rates.eval_seconds_per_episode / cfg.actors
+    return {"collect": collect, "train": train, "score": score, "evaluate": evaluate}
+
+
+def estimate(runs, parallel: int, cores: int | None = None, measure_fn=measure) -> dict:
+    """The predicted wall time of ``runs`` (validated RunConfigs), per phase and environment."""
+    cores = cores or os.cpu_count() or 1
+    rates: dict[tuple, Rates] = {}
+    per_run = []
+    for cfg in runs:
+        k = _key(cfg)
+        if k not in rates:
+            rates[k] = measure_fn(cfg)
+        per_run.append((cfg, run_cost(cfg, rates[k])))
+    at_once = max(1, min(parallel, cores))
+    by_phase = {p: sum(c[p] for _, c in per_run) / at_once for p in PHASES}
+    by_env: dict[str, float] = {}
+    for cfg, c in per_run:
+        by_env[cfg.env] = by_env.get(cfg.env, 0.0) + sum(c.values()) / at_once
+    longest = max((sum(c.values()) for _, c in per_run), default=0.0)
+    total = max(sum(by_phase.values()), longest)
+    return {"runs": len(per_run), "runs_at_once": at_once, "cores": cores, "seconds_by_phase": by_phase,
+            "seconds_by_env": by_env, "longest_run_seconds": longest, "total_seconds": total,
+            "measured": {"/".join(map(str, k[:2])) + f" {k[3]} {k[6]}": r.__dict__ for k, r in rates.items()},
+            "not_modelled": "start-up of each run's Ray actors; store writes and round boundaries"}
+
+
+__all__ = ["PHASES", "Rates", "estimate", "measure", "run_cost"]

@@ -907,8 +907,8 @@ def _norm_note(entries: list[Entry]) -> str:
         txt += "; missing in " + ", ".join(f"{n} ({why})" for why, n in sorted(missing.items()))
     n_base = sum(e.baseline_norm_gap is not None for e in entries)
     return txt + (f". Default-context normalised gap in {n_base} runs (from the artifact's J*, J_default and "
-                  "J_random where the file has no eval list; `—` where J* does not exceed J_random at some "
-                  "context, so the share is undefined).")
+                  "J_random where the file has no eval list; contexts where J* does not beat J_random have no "
+                  "gain to lose and are left out of a set's maximum).")
 
 
 def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "lstm", title: str = "") -> str:

@@ -354,7 +354,7 @@ class Run:
             self.progress("evaluate")
             t3 = time.perf_counter()
             with metrics.phase("evaluate"):
-                evaluation = guard.call(cfg.rounds, "evaluate", lambda: evaluate_run(
+                evaluation = guard.call(cfg.rounds, "evaluate", lambda: evaluate_final(
                     policy, cfg, table, ident,
                     remote_j_pi(ray, self.workers, cfg.rounds, cfg, policy.j_star_data().get("max_steps"))))
             te = time.perf_counter() - t3
@@ -692,7 +692,7 @@ def _actor_pid(_self) -> int:
 
 
 def remote_j_pi(ray, workers, version: int, cfg: RunConfig, max_steps):
-    """A ``j_pi_fn`` for :func:`evaluate_run` that splits the rows over the rollout actors."""
+    """A ``j_pi_fn`` for :func:`evaluate_final` that splits the rows over the rollout actors."""
 
     def j_pi(rows: np.ndarray, seed_ids: np.ndarray) -> np.ndarray:
         parts = np.array_split(np.arange(len(rows)), len(workers))
@@ -703,70 +703,21 @@ def remote_j_pi(ray, workers, version: int, cfg: RunConfig, max_steps):
     return j_pi
 
 
-def evaluate_run(policy, cfg: RunConfig, table, ident, j_pi_fn=None) -> dict:
-    """J_pi with the final estimator, J* and the default-context baseline on the evaluation sets.
-
-    With ``eval_contexts_per_set`` smaller than the artifact's sets, the first contexts of every
-    set are used (their episode seeds do not depend on the set size, so the artifact's J* for them
-    stays valid). J* is recomputed only when the episodes or seed differ from the artifact's.
-    ``j_pi_fn(rows, seed_ids)`` computes J_pi for the rows of all sets at once (the run passes
-    :func:`remote_j_pi`, which shares them among the actors); by default it runs here.
-    """
+def evaluate_final(policy, cfg: RunConfig, table, ident, j_pi_fn=None) -> dict:
+    """The evaluation protocol (:func:`forgetful.evaluate.evaluate_run`) with the final estimator."""
     from ..estimator.models import build
-    from ..estimator.online import EstimatorProvider
     from ..estimator.weights import load_weights
-    from ..evaluate import (default_baseline, evaluate_returns, mean_gap, normalised_gap, random_returns,
-                            robustness_gap, true_returns)
+    from ..evaluate import evaluate_run
 
     model = build(ident.spec)
     manifest, blob = table.get(cfg.rounds)
     load_weights(manifest, blob, ident, model)
-    sets = policy.eval_sets()
-    data = policy.j_star_data()
-    m = min([len(s) for s in sets] + ([cfg.eval_contexts_per_set] if cfg.eval_contexts_per_set else []))
-    same = int(data["episodes"]) == cfg.eval_episodes and int(data["seed"]) == cfg.eval_seed
-    max_steps = data.get("max_steps")
-    if j_pi_fn is None:
-        def j_pi_fn(rows, seed_ids):
-            return evaluate_returns(policy, rows, lambda c: EstimatorProvider(model, ident.layout, len(c)),
-                                    cfg.eval_episodes, cfg.eval_seed, max_steps=max_steps, seed_ids=seed_ids)
-    all_rows = np.concatenate([s.values[:m] for s in sets])
-    all_pi = j_pi_fn(all_rows, np.tile(np.arange(m), len(sets))).reshape(len(sets), m)
-    js, jp, jd, jr, ctxs = [], [], [], [], []
-    for si, s in enumerate(sets):
-        raw = s.values[:m]
-        if same:
-            j_star = np.asarray(data["j_star"][si][:m], dtype=np.float64)
-            j_def = (np.asarray(data["j_default"][si][:m], dtype=np.float64) if "j_default" in data
-                     else default_baseline(policy, raw, cfg.eval_episodes, cfg.eval_seed, max_steps=max_steps))
-            j_rnd = (np.asarray(data["j_random"][si][:m], dtype=np.float64) if "j_random" in data
-                     else random_returns(policy.env, policy.features, raw, cfg.eval_episodes, cfg.eval_seed,
-                                    max_steps=max_steps))
-        else:
-            j_star = true_returns(policy, raw, cfg.eval_episodes, cfg.eval_seed, max_steps=max_steps)
-            j_def = default_baseline(policy, raw, cfg.eval_episodes, cfg.eval_seed, max_steps=max_steps)
-            j_rnd = random_returns(policy.env, policy.features, raw, cfg.eval_episodes, cfg.eval_seed,
-                                   max_steps=max_steps)
-        j_pi = all_pi[si]
-        js.append(j_star), jp.append(j_pi), jd.append(j_def), jr.append(j_rnd), ctxs.append(raw)
-    JS, JP, JD, JR = np.stack(js), np.stack(jp), np.stack(jd), np.stack(jr)
-    feats = tuple(policy.features)
-    ev = [{"set": si, "context": dict(zip(feats, map(float, ctxs[si][i]))), "j_star": float(JS[si, i]),
-           "j_pi": float(JP[si, i]), "j_default": float(JD[si, i]), "j_random": float(JR[si, i])}
-          for si in range(len(sets)) for i in range(m)]
-    return {
-        "robustness_gap": robustness_gap(JS, JP), "mean_gap": mean_gap(JS, JP),
-        "normalised_gap": normalised_gap(JS, JP, JR),
-        "baseline": {"robustness_gap": robustness_gap(JS, JD), "mean_gap": mean_gap(JS, JD),
-                     "normalised_gap": normalised_gap(JS, JD, JR)},
-        "eval": ev,
-        "protocol": {"sets": len(sets), "contexts_per_set": m, "episodes": cfg.eval_episodes,
-                     "seed": cfg.eval_seed, "j_star_from_artifact": same, "max_steps": max_steps},
-    }
+    return evaluate_run(policy, model, ident.layout, cfg.eval_episodes, cfg.eval_seed, cfg.eval_contexts_per_set,
+                        j_pi_fn)
 
 
 def run(cfg: RunConfig, out: Path, progress=None) -> dict:
     return Run(cfg, out, progress).execute()
 
 
-__all__ = ["Run", "RunConfig", "evaluate_run", "package_versions", "run"]
+__all__ = ["Run", "RunConfig", "evaluate_final", "package_versions", "run"]

@@ -1,0 +1,455 @@
+"""The estimator's inner training loop (minibatch Adam steps) run as compiled JAX code, with the
+eager PyTorch loop it must equal.
+
+One job: given a torch estimator built by :func:`forgetful.estimator.models.build`, take a
+sequence of Adam steps over given minibatches and put the trained weights back into the module.
+Nothing here chooses data, splits or stops early: the caller (``training.py``) decides which rows
+or trajectories form each step, so the minibatch order, the losses and the weights of a round are
+the caller's, whichever executor runs them.
+
+* :class:`EagerTrainer` is the reference: the plain PyTorch loop (``torch.optim.Adam``), one
+  ``forward``/``backward``/``step`` per minibatch.
+* :class:`FastTrainer` runs the same steps as ``jax.lax.scan`` over chunks of minibatches, each
+  chunk one compiled XLA call (forward, backward and Adam fused, no Python per step). Its
+  forward functions are derived from the torch module's own layers and parameter tensors
+  (``nn.Sequential`` of ``Linear``/``ReLU``; one-layer ``nn.LSTM``/``nn.GRU`` with torch's gate
+  order and biases, then a ``Linear`` head), so there is one definition of each architecture and
+  the weights file the rollout actors load is the module's own ``state_dict``.
+* :func:`make_trainer` returns a ``FastTrainer`` where JAX imports, else an
+  ``EagerTrainer``; ``trainer.backend`` says which ran.
+
+Contract of both trainers (the state is one round's optimiser; make a new trainer each round):
+
+* ``run_mlp(X, Y, batches) -> losses``: X (N, D), Y (N, F) float32; ``batches`` an int array
+  (steps, B) of row indices or a sequence of index arrays (the last may be shorter); one Adam
+  step per batch, in order; the loss of a step is ``F.mse_loss(model(X[idx]), Y[idx])``.
+* ``run_seq(x, y, m, batches) -> losses``: x (Ntraj, T, D) padded, y (Ntraj, F), m (Ntraj, T)
+  the 0/1 mask of real steps; ``batches`` trajectory indices per step; the loss of a step is
+  ``(((model(x_b) - y_b[:, None]) ** 2).mean(-1) * m_b).sum() / m_b.sum()``, the same whatever
+  the padding length (padded steps come after the real ones and carry zero weight).
+* Repeated ``run_*`` calls continue the same Adam state (epochs of one round).
+* ``write_back()`` copies the trained parameters into the torch module (``FastTrainer``; a no-op
+  for ``EagerTrainer``, which trains the module in place). ``read_module()`` takes the module's
+  current parameters (e.g. after the caller restored a best state), keeping the Adam state.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..errors import ForgetfulError
+
+#: scan lengths a run of steps is decomposed into (greedy, largest first): every step count runs
+#: exactly, with at most len(CHUNKS) compiled variants per batch shape and no padded steps.
+CHUNKS = (64, 8, 1)
+#: recurrent sequences are padded, per chunk, to a multiple of this (capped at the global length),
+#: so that a chunk of short trajectories does not pay for the longest one and the number of
+#: compiled variants stays small.
+SEQ_BUCKET = 64
+
+
+def _as_batches(batches) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, B) indices and (steps, B) 0/1 weights; shorter batches padded with index 0, weight 0."""
+    if isinstance(batches, np.ndarray) and batches.ndim == 2:
+        idx = batches.astype(np.int64)
+        return idx, np.ones(idx.shape, np.float32)
+    if isinstance(batches, torch.Tensor) and batches.ndim == 2:
+        idx = batches.numpy().astype(np.int64)
+        return idx, np.ones(idx.shape, np.float32)
+    rows = [np.asarray(b, np.int64).reshape(-1) for b in batches]
+    if not rows:
+        return np.zeros((0, 1), np.int64), np.zeros((0, 1), np.float32)
+    if any(len(r) == 0 for r in rows):
+        raise ForgetfulError("an empty minibatch was given (every step needs at least one index)")
+    width = max(len(r) for r in rows)
+    idx = np.zeros((len(rows), width), np.int64)
+    w = np.zeros((len(rows), width), np.float32)
+    for i, r in enumerate(rows):
+        idx[i, :len(r)] = r
+        w[i, :len(r)] = 1.0
+    return idx, w
+
+
+def _batch_list(batches) -> list[np.ndarray]:
+    if isinstance(batches, torch.Tensor):
+        batches = batches.numpy()
+    return [np.asarray(b, np.int64).reshape(-1) for b in batches]
+
+
+class EagerTrainer:
+    """The reference loop: ``torch.optim.Adam`` on the module itself, one eager step per batch."""
+
+    backend = "eager"
+
+    def __init__(self, model: nn.Module, recurrent: bool, lr: float = 1e-3):
+        self.model, self.recurrent = model, recurrent
+        self.opt = torch.optim.Adam(model.parameters(), lr=lr)
+
+    def run_mlp(self, X, Y, batches) -> np.ndarray:
+        X, Y = torch.as_tensor(np.asarray(X, np.float32)), torch.as_tensor(np.asarray(Y, np.float32))
+        losses = []
+        self.model.train()
+        for idx in _batch_list(batches):
+            i = torch.from_numpy(idx)
+            loss = nn.functional.mse_loss(self.model(X[i]), Y[i])
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.opt.step()
+            losses.append(loss.item())
+        return np.asarray(losses, np.float64)
+
+    def run_seq(self, x, y, m, batches) -> np.ndarray:
+        x = torch.as_tensor(np.asarray(x, np.float32))
+        y = torch.as_tensor(np.asarray(y, np.float32))
+        m = torch.as_tensor(np.asarray(m, np.float32))
+        lengths = m.sum(1).to(torch.int64)
+        losses = []
+        self.model.train()
+        for idx in _batch_list(batches):
+            i = torch.from_numpy(idx)
+            t = int(lengths[i].max())  # padded to this batch's longest trajectory
+            xb, yb, mb = x[i, :t], y[i], m[i, :t]
+            se = ((self.model(xb) - yb[:, None, :]) ** 2).mean(-1)
+            loss = (se * mb).sum() / mb.sum()
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.opt.step()
+            losses.append(loss.item())
+        return np.asarray(losses, np.float64)
+
+    def write_back(self) -> None:
+        """The module is trained in place; nothing to copy."""
+
+    def read_module(self) -> None:
+        """The optimiser already holds the module's own parameter tensors."""
+
+
+_JAX = None
+
+
+def _import_jax():
+    """JAX, set up for one CPU thread per process (a Ray actor gets one core); None if it is
+    missing. XLA reads its flags when its backend starts, so they are set before the import."""
+    global _JAX
+    if _JAX is None:
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_cpu_multi_thread_eigen" not in flags:
+            os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false"
+                                       " intra_op_parallelism_threads=1").strip()
+        try:
+            import jax
+            import jax.numpy as jnp
+        except ImportError:
+            _JAX = False
+        else:
+            _JAX = (jax, jnp)
+    return _JAX or None
+
+
+def jax_available() -> bool:
+    return _import_jax() is not None
+
+
+def _mlp_structure(model: nn.Module) -> list[tuple[str, str | None]]:
+    """The MLP as (op, parameter prefix) read from the module: ``linear`` or ``relu``."""
+    net = getattr(model, "net", None)
+    if not isinstance(net, nn.Sequential):
+        raise ForgetfulError(f"fast training supports MLPs as nn.Sequential under .net, not {type(model).__name__}")
+    ops = []
+    for name, layer in net.named_children():
+        if isinstance(layer, nn.Linear) and layer.bias is not None:
+            ops.append(("linear", f"net.{name}."))
+        elif isinstance(layer, nn.ReLU):
+            ops.append(("relu", None))
+        else:
+            raise ForgetfulError(f"fast training has no rule for layer {type(layer).__name__} of the MLP")
+    return ops
+
+
+def _rnn_structure(model: nn.Module) -> str:
+    rnn, head = getattr(model, "rnn", None), getattr(model, "head", None)
+    if not isinstance(rnn, (nn.LSTM, nn.GRU)) or not isinstance(head, nn.Linear):
+        raise ForgetfulError(f"fast training supports .rnn (LSTM/GRU) + .head (Linear), not {type(model).__name__}")
+    if rnn.num_layers != 1 or rnn.bidirectional or not rnn.batch_first or not rnn.bias or rnn.proj_size:
+        raise ForgetfulError("fast training supports one-layer, one-direction, batch_first recurrent layers "
+                             "with biases")
+    return "lstm" if isinstance(rnn, nn.LSTM) else "gru"
+
+
+def _forward_fns(model: nn.Module, recurrent: bool):
+    """A pure function ``f(params, x)`` equal to ``model(x)``; ``params`` keyed like
+    ``model.named_parameters()``."""
+    jax, jnp = _import_jax()
+    if not recurrent:
+        ops = _mlp_structure(model)
+
+        def mlp(p, x):
+            for op, pre in ops:
+                x = x @ p[pre + "weight"].T + p[pre + "bias"] if op == "linear" else jax.nn.relu(x)
+            return x
+        return mlp
+
+    kind = _rnn_structure(model)
+    seq = _lstm_seq() if kind == "lstm" else _gru_seq()
+
+    def rnn(p, x):  # x (B, T, D) -> (B, T, F)
+        B, T, D = x.shape
+        # the input projections of every step in one 2-D product (they do not depend on the
+        # state), time-major for the scan
+        xt = jnp.swapaxes(x, 0, 1).reshape(T * B, D)
+        gi = (xt @ p["rnn.weight_ih_l0"].T + p["rnn.bias_ih_l0"]).reshape(T, B, -1)
+        hs = seq(p["rnn.weight_hh_l0"], p["rnn.bias_hh_l0"], gi).reshape(T * B, -1)
+        out = (hs @ p["head.weight"].T + p["head.bias"]).reshape(T, B, -1)
+        return jnp.swapaxes(out, 0, 1)
+    return rnn
+
+
+#: time steps per iteration of the recurrent scans (fewer loop iterations; measured best of 1, 4, 8, 25)
+UNROLL = 8
+
+
+def _lstm_seq():
+    """``hs = seq(w_hh, b_hh, gi)``: torch's one-layer LSTM from zero state over the projected
+    inputs ``gi`` (T, B, 4H) (gate order i, f, g, o), with a hand-written backward pass (BPTT):
+    the reverse scan carries only (dh, dc) and does one (B, 4H) x (4H, H) product per step; the
+    weight gradients are one product over all steps afterwards."""
+    jax, jnp = _import_jax()
+    sig = jax.nn.sigmoid
+
+    def forward(w_hh, b_hh, gi):
+        H = w_hh.shape[1]
+        w_t = w_hh.T
+
+        def cell(carry, g_in):
+            h, c = carry
+            g = g_in + h @ w_t + b_hh
+            i, f, gg, o = sig(g[:, :H]), sig(g[:, H:2 * H]), jnp.tanh(g[:, 2 * H:3 * H]), sig(g[:, 3 * H:])
+            c_new = f * c + i * gg
+            tc = jnp.tanh(c_new)
+            h_new = o * tc
+            return (h_new, c_new), (h_new, h, c, i, f, gg, o, tc)
+        z = jnp.zeros((gi.shape[1], H), gi.dtype)
+        _, res = jax.lax.scan(cell, (z, z), gi, unroll=UNROLL)
+        return res
+
+    @jax.custom_vjp
+    def seq(w_hh, b_hh, gi):
+        return forward(w_hh, b_hh, gi)[0]
+
+    def fwd(w_hh, b_hh, gi):
+        res = forward(w_hh, b_hh, gi)
+        return res[0], (w_hh, res[1:])
+
+    def bwd(saved, d_hs):
+        w_hh, (h_prev, c_prev, i, f, gg, o, tc) = saved
+        H = w_hh.shape[1]
+
+        def cell(carry, xs):
+            dh_next, dc_next = carry
+            dh_out, cp, i, f, gg, o, tc = xs
+            dh = dh_out + dh_next
+            dc = dc_next + dh * o * (1.0 - tc * tc)
+            da = jnp.concatenate([dc * gg * i * (1.0 - i), dc * cp * f * (1.0 - f),
+                                  dc * i * (1.0 - gg * gg), dh * tc * o * (1.0 - o)], axis=-1)
+            return (da @ w_hh, dc * f), da
+        z = jnp.zeros((d_hs.shape[1], H), d_hs.dtype)
+        _, da = jax.lax.scan(cell, (z, z), (d_hs, c_prev, i, f, gg, o, tc), reverse=True, unroll=UNROLL)
+        d_w = jnp.einsum("tbg,tbh->gh", da, h_prev)
+        return d_w, da.sum((0, 1)), da
+    seq.defvjp(fwd, bwd)
+    return seq
+
+
+def _gru_seq():
+    """``hs = seq(w_hh, b_hh, gi)``: torch's one-layer GRU from zero state over the projected
+    inputs ``gi`` (T, B, 3H) (gate order r, z, n; ``n = tanh(i_n + r * (W_hn h + b_hn))``), with a
+    hand-written backward pass as for the LSTM."""
+    jax, jnp = _import_jax()
+    sig = jax.nn.sigmoid
+
+    def forward(w_hh, b_hh, gi):
+        H = w_hh.shape[1]
+        w_t = w_hh.T
+
+        def cell(h, g_in):
+            gh = h @ w_t + b_hh
+            r = sig(g_in[:, :H] + gh[:, :H])
+            z = sig(g_in[:, H:2 * H] + gh[:, H:2 * H])
+            hn = gh[:, 2 * H:]
+            n = jnp.tanh(g_in[:, 2 * H:] + r * hn)
+            h_new = (1.0 - z) * n + z * h
+            return h_new, (h_new, h, r, z, n, hn)
+        _, res = jax.lax.scan(cell, jnp.zeros((gi.shape[1], H), gi.dtype), gi, unroll=UNROLL)
+        return res
+
+    @jax.custom_vjp
+    def seq(w_hh, b_hh, gi):
+        return forward(w_hh, b_hh, gi)[0]
+
+    def fwd(w_hh, b_hh, gi):
+        res = forward(w_hh, b_hh, gi)
+        return res[0], (w_hh, res[1:])
+
+    def bwd(saved, d_hs):
+        w_hh, (h_prev, r, z, n, hn) = saved
+        H = w_hh.shape[1]
+
+        def cell(dh_next, xs):
+            dh_out, hp, r, z, n, hn = xs
+            dh = dh_out + dh_next
+            dan = dh * (1.0 - z) * (1.0 - n * n)
+            dar = dan * hn * r * (1.0 - r)
+            daz = dh * (hp - n) * z * (1.0 - z)
+            dgh = jnp.concatenate([dar, daz, dan * r], axis=-1)
+            dgi = jnp.concatenate([dar, daz, dan], axis=-1)
+            return dh * z + dgh @ w_hh, (dgi, dgh)
+        _, (dgi, dgh) = jax.lax.scan(cell, jnp.zeros((d_hs.shape[1], H), d_hs.dtype),
+                                     (d_hs, h_prev, r, z, n, hn), reverse=True, unroll=UNROLL)
+        return jnp.einsum("tbg,tbh->gh", dgh, h_prev), dgh.sum((0, 1)), dgi
+    seq.defvjp(fwd, bwd)
+    return seq
+
+
+_COMPILED: dict = {}
+
+
+def _chunk_fn(model: nn.Module, recurrent: bool, lr: float):
+    """A jitted ``(params, (m, v), step_scalars, *data) -> (params, (m, v), losses)`` scanning
+    its steps, cached per architecture and learning rate (jit then caches per shape)."""
+    key = (_structure_key(model, recurrent), float(lr))
+    if key in _COMPILED:
+        return _COMPILED[key]
+    jax, jnp = _import_jax()
+    fwd = _forward_fns(model, recurrent)
+    tmap = jax.tree_util.tree_map
+
+    if recurrent:
+        def loss_fn(p, xb, yb, mb):
+            se = ((fwd(p, xb) - yb[:, None, :]) ** 2).mean(-1)
+            return (se * mb).sum() / mb.sum()
+    else:
+        def loss_fn(p, xb, yb, wb):
+            se = ((fwd(p, xb) - yb) ** 2).mean(-1)  # per row, mean over features
+            return (se * wb).sum() / wb.sum()
+
+    grad = jax.value_and_grad(loss_fn)
+
+    def body(carry, data):
+        p, (m, v) = carry
+        (step_size, bc2_sqrt), batch = data[:2], data[2:]
+        loss, g = grad(p, *batch)
+        # torch.optim.Adam (foreach, no weight decay, no amsgrad), operation for operation:
+        # m.lerp_(g, 1 - beta1); v.mul_(beta2).addcmul_(g, g, 1 - beta2);
+        # p.addcdiv_(m, v.sqrt() / sqrt(bc2) + eps, value=-lr / bc1)
+        m = tmap(lambda m_, g_: m_ + (1 - BETAS[0]) * (g_ - m_), m, g)
+        v = tmap(lambda v_, g_: v_ * BETAS[1] + (1 - BETAS[1]) * (g_ * g_), v, g)
+        p = tmap(lambda p_, m_, v_: p_ - step_size * (m_ / (jnp.sqrt(v_) / bc2_sqrt + EPS)), p, m, v)
+        return (p, (m, v)), loss
+
+    @jax.jit
+    def run(p, s, *data):
+        (p, s), losses = jax.lax.scan(body, (p, s), data)
+        return p, s, losses
+
+    _COMPILED[key] = run
+    return run
+
+
+#: torch.optim.Adam's defaults
+BETAS, EPS = (0.9, 0.999), 1e-8
+
+
+def _structure_key(model: nn.Module, recurrent: bool) -> tuple:
+    return (type(model).__name__, recurrent,
+            tuple((n, tuple(p.shape)) for n, p in model.named_parameters()),
+            _rnn_structure(model) if recurrent else tuple(op for op, _ in _mlp_structure(model)))
+
+
+def _chunks(steps: int) -> list[tuple[int, int]]:
+    """(start, length) of consecutive scans covering ``steps`` with lengths from ``CHUNKS``."""
+    out, i = [], 0
+    for c in CHUNKS:
+        while steps - i >= c:
+            out.append((i, c))
+            i += c
+    return out
+
+
+class FastTrainer:
+    """The eager loop's steps as compiled JAX scans over chunks of minibatches (see module doc).
+
+    ``dtype`` is the working precision (float32, as the torch module; float64 only inside
+    ``jax.enable_x64`` with a float64 module, for the equivalence test).
+    """
+
+    backend = "jax"
+
+    def __init__(self, model: nn.Module, recurrent: bool, lr: float = 1e-3, dtype=np.float32):
+        mods = _import_jax()
+        if mods is None:
+            raise ForgetfulError("FastTrainer needs jax (pip install 'forgetful[brax]'); "
+                                 "make_trainer falls back to EagerTrainer")
+        self._jax, self._jnp = mods
+        self.model, self.recurrent, self.lr, self.dtype = model, recurrent, float(lr), np.dtype(dtype)
+        self._run = _chunk_fn(model, recurrent, lr)
+        self._cpu = self._jax.devices("cpu")[0]
+        self.read_module()
+        zeros = {n: self._jax.device_put(np.zeros(p.shape, self.dtype), self._cpu) for n, p in self._params.items()}
+        self._state = (zeros, dict(zeros))
+        self.steps = 0  # Adam steps taken this round (torch's ``state["step"]``)
+
+    def read_module(self) -> None:
+        self._params = {n: self._jax.device_put(p.detach().cpu().numpy().astype(self.dtype), self._cpu)
+                        for n, p in self.model.named_parameters()}
+
+    def write_back(self) -> None:
+        with torch.no_grad():
+            for n, p in self.model.named_parameters():
+                p.copy_(torch.from_numpy(np.array(self._params[n])))
+
+    def _scan(self, parts: Sequence[np.ndarray]) -> np.ndarray:
+        n = len(parts[0])
+        # bias corrections in double precision on the host, as torch computes them from a Python
+        # float step count (in float32, 1 - 0.999**t is off by ~1e-5 relative at t = 1)
+        t = np.arange(self.steps + 1, self.steps + n + 1, dtype=np.float64)
+        step_size = (self.lr / (1.0 - BETAS[0] ** t)).astype(self.dtype)
+        bc2_sqrt = np.sqrt(1.0 - BETAS[1] ** t).astype(self.dtype)
+        dev = [self._jax.device_put(a, self._cpu) for a in (step_size, bc2_sqrt, *parts)]
+        self._params, self._state, losses = self._run(self._params, self._state, *dev)
+        self.steps += n
+        return losses
+
+    def run_mlp(self, X, Y, batches) -> np.ndarray:
+        X, Y = np.asarray(X, self.dtype), np.asarray(Y, self.dtype)
+        idx, w = _as_batches(batches)
+        w = w.astype(self.dtype)
+        out = [self._scan((X[idx[a:a + n]], Y[idx[a:a + n]], w[a:a + n])) for a, n in _chunks(len(idx))]
+        return np.concatenate([np.asarray(o, np.float64) for o in out]) if out else np.zeros(0)
+
+    def run_seq(self, x, y, m, batches) -> np.ndarray:
+        x, y, m = np.asarray(x, self.dtype), np.asarray(y, self.dtype), np.asarray(m, self.dtype)
+        idx, w = _as_batches(batches)
+        w = w.astype(self.dtype)
+        lengths = m.sum(1).astype(np.int64)
+        T = x.shape[1]
+        out = []
+        for a, n in _chunks(len(idx)):
+            ii, ww = idx[a:a + n], w[a:a + n]
+            t = min(T, -(-int(lengths[ii].max()) // SEQ_BUCKET) * SEQ_BUCKET)
+            # the padded trajectories of a short batch: index 0 with mask 0 (no weight in the loss)
+            out.append(self._scan((x[ii, :t], y[ii], m[ii, :t] * ww[:, :, None])))
+        return np.concatenate([np.asarray(o, np.float64) for o in out]) if out else np.zeros(0)
+
+
+def make_trainer(model: nn.Module, recurrent: bool, lr: float = 1e-3, backend: str = "auto"):
+    """A ``FastTrainer`` where JAX imports (``backend`` "auto" or "jax"), else an ``EagerTrainer``."""
+    if backend not in ("auto", "jax", "eager"):
+        raise ForgetfulError(f"unknown training backend {backend!r}; valid: auto, jax, eager")
+    if backend == "eager" or (backend == "auto" and not jax_available()):
+        return EagerTrainer(model, recurrent, lr)
+    return FastTrainer(model, recurrent, lr)

@@ -209,8 +209,9 @@ def _forward_fns(model: nn.Module, recurrent: bool):
     return rnn
 
 
-#: time steps per iteration of the recurrent scans (fewer loop iterations; measured best of 1, 4, 8, 25)
-UNROLL = 8
+#: time steps per iteration of the recurrent scans: 8 tripled the compile time (4 s to 13 s a
+#: chunk shape) and gave no measurable speed (1.39 against 1.52 ms a step for the LSTM)
+UNROLL = 1
 
 
 def _lstm_seq():

@@ -10,7 +10,10 @@ Every figure is a ratio against a baseline measured in the same call:
   matrix products alone, the arithmetic floor of acting), and for MuJoCo the physics alone
   (``mj_step`` without gymnasium); an actor must at least step the env *and* run its networks, so
   its ratio against raw stepping is at most raw_time / (raw_time + network_time).
-* learner: estimator training samples/s against a bare PyTorch loop (same model, batch, data).
+* learner: each estimator's training samples/s (``estimator.fused``) against the eager PyTorch
+  loop on the same model, minibatches and Adam, and against the arithmetic ceiling (3x the forward's
+  multiply-accumulates at the rate this core reaches on the same matrix products); beside it,
+  ``train_round`` against a bare loop.
 * store: trajectory ingest against raw redis-py pipelined SETs of the same bytes; deletion time.
 * run: the default demo experiment end to end, split by phase.
 
@@ -390,81 +393,214 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
     return out
 
 
-def bench_learner(quick: bool = False, arch: str = "mlp-narrow") -> dict:
-    """``train_round`` against a bare loop on the same model, batch and data (same epochs).
+#: minibatch of each estimator in the learner figures: the authors' protocols (64 windows for the
+#: MLPs; 2 trajectories of 200 steps for the recurrent models)
+LEARNER_BATCH = {"mlp-wide": 64, "mlp-narrow": 64, "lstm": 2, "gru": 2}
+#: Adam steps of one timed call (full, quick): one authors' MLP round; 100 recurrent steps
+LEARNER_STEPS = {"mlp": (200, 128), "rnn": (100, 16)}
 
-    Both are warmed up once, then alternated ``reps`` times (which goes first alternates too); the
-    medians are reported, so that a burst of load on the shared machine does not land on one side only.
-    """
+
+def _learner_case(arch: str, quick: bool, rng) -> tuple:
+    """(model, recurrent, data, batches, samples) of one estimator's learner figure: pendulum's
+    history window (19 inputs), one context feature, minibatches drawn without replacement."""
+    from ..estimator.models import EstimatorSpec, build
+
+    spec = EstimatorSpec(arch, 19, 1)
+    torch.manual_seed(0)
+    model = build(spec)
+    steps = LEARNER_STEPS["rnn" if spec.recurrent else "mlp"][1 if quick else 0]
+    B = LEARNER_BATCH[arch]
+    n_traj, T = 100, 200
+    y = rng.uniform(0.5, 1.5, size=(n_traj, 1)).astype(np.float32)
+    x = rng.normal(size=(n_traj, T, 19)).astype(np.float32)
+    if spec.recurrent:
+        m = np.ones((n_traj, T), np.float32)
+        order = np.concatenate([rng.permutation(n_traj) for _ in range(-(-steps * B // n_traj))])
+        batches = order[:steps * B].reshape(steps, B)
+        return model, True, (x, y, m), batches, steps * B * T
+    X, Y = x.reshape(-1, 19), np.repeat(y, T, axis=0)
+    batches = rng.permutation(len(X))[:steps * B].reshape(steps, B)
+    return model, False, (X, Y), batches, steps * B
+
+
+def _run(trainer, recurrent: bool, data: tuple, batches) -> None:
+    if recurrent:
+        trainer.run_seq(*data, batches)
+    else:
+        trainer.run_mlp(*data, batches)
+
+
+def _eager_profile(model, recurrent: bool, data: tuple, batches, steps: int) -> dict:
+    """Milliseconds per step of the eager loop's three parts (forward + loss, zero_grad + backward,
+    Adam step), each timed on its own over ``steps`` steps: where the eager loop's time goes."""
+    import copy
+
+    m = copy.deepcopy(model)
+    opt = torch.optim.Adam(m.parameters(), lr=1e-3)
+    parts = np.zeros(3)
+    tensors = [torch.from_numpy(a) for a in data]
+    for k in range(steps + 2):  # the first two are warm-up
+        i = torch.from_numpy(np.asarray(batches[k % len(batches)]))
+        t0 = time.perf_counter()
+        if recurrent:
+            x, y, mk = (t[i] for t in tensors)
+            loss = ((((m(x) - y[:, None, :]) ** 2).mean(-1)) * mk).sum() / mk.sum()
+        else:
+            loss = torch.nn.functional.mse_loss(m(tensors[0][i]), tensors[1][i])
+        t1 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        t2 = time.perf_counter()
+        opt.step()
+        t3 = time.perf_counter()
+        if k >= 2:
+            parts += (t1 - t0, t2 - t1, t3 - t2)
+    ms = parts / steps * 1e3
+    return {"forward_loss": float(ms[0]), "backward": float(ms[1]), "adam_step": float(ms[2]),
+            "total": float(ms.sum())}
+
+
+def _learner_products(model, recurrent: bool) -> list[tuple[int, int]]:
+    """(in, out) of every weight matrix one training sample passes through (for a recurrent model,
+    its input, recurrent and head matrices at every time step)."""
+    if not recurrent:
+        return [(lin.in_features, lin.out_features) for lin in model.net if isinstance(lin, torch.nn.Linear)]
+    rnn, head = model.rnn, model.head
+    g = rnn.weight_ih_l0.shape[0]
+    return [(rnn.input_size, g), (rnn.hidden_size, g), (head.in_features, head.out_features)]
+
+
+def _learner_ceiling(model, recurrent: bool, seconds: float, rows: int = 4096) -> dict:
+    """The arithmetic ceiling of training: forward + backward cost about 3x the forward's
+    multiply-accumulates, at the rate this core reaches on the same matrix products: ``F.linear``
+    of every weight matrix a sample passes through, float32, one thread, timed now, on ``rows``
+    rows per call so that the rate is the arithmetic's and not the per-call overhead's (at a
+    minibatch of 64 rows the call overhead of these small layers dominates). For a recurrent
+    model the time steps are counted as rows, as if they did not depend on each other, so its
+    ceiling is an upper bound that ignores the recurrence and the gate arithmetic."""
+    import torch.nn.functional as F
+
+    gen = torch.Generator().manual_seed(0)
+    shapes = _learner_products(model, recurrent)
+    pairs = [(torch.randn(rows, i, generator=gen), torch.randn(o, i, generator=gen), torch.randn(o, generator=gen))
+             for i, o in shapes]
+
+    def products() -> None:
+        for x, w, b in pairs:
+            F.linear(x, w, b)
+
+    with torch.inference_mode():
+        products()  # warm-up
+        rate = _timed(products, rows, seconds)  # rows per second
+    macs = int(sum(i * o for i, o in shapes))
+    return {"macs_per_sample": macs, "gmacs_per_second": rate * macs / 1e9,
+            "ceiling_samples_per_second": rate / 3.0}
+
+
+def _train_round_vs_bare(quick: bool) -> dict:
+    """``train_round`` (mlp-narrow) against a bare eager loop on the same model, batch and data."""
     from ..estimator.features import HistoryLayout
     from ..estimator.models import EstimatorSpec, build
     from ..estimator.training import TrainConfig, make_example, train_round
 
-    torch.set_num_threads(1)
     rng = np.random.default_rng(0)
     layout = HistoryLayout(3, 1, 4, False)
-    n_traj = 100 if quick else 400
+    n_traj = 50 if quick else 400
     exs = [make_example(layout, rng.normal(size=(201, 3)).astype(np.float32),
                         rng.normal(size=(200, 1)).astype(np.float32), rng.uniform(0.5, 1.5, size=1))
            for _ in range(n_traj)]
-    epochs = 1 if quick else 3
-    reps = 3 if quick else 5
-    cfg = TrainConfig.for_arch(arch, max_epochs=epochs, min_epochs=epochs, patience=epochs, val_fraction=0.0)
-    recurrent = arch in ("lstm", "gru")
-    if recurrent:
-        RX = torch.from_numpy(np.stack([e.x for e in exs]))
-        RY = torch.from_numpy(np.stack([e.y for e in exs]))
-    else:
-        X = torch.from_numpy(np.concatenate([e.x for e in exs]))
-        Y = torch.from_numpy(np.concatenate([np.broadcast_to(e.y, (len(e.x), 1)) for e in exs]).astype(np.float32))
+    epochs, reps = (1, 3) if quick else (3, 5)
+    cfg = TrainConfig.for_arch("mlp-narrow", max_epochs=epochs, min_epochs=epochs, patience=epochs, val_fraction=0.0)
+    X = torch.from_numpy(np.concatenate([e.x for e in exs]))
+    Y = torch.from_numpy(np.concatenate([np.broadcast_to(e.y, (len(e.x), 1)) for e in exs]).astype(np.float32))
 
     def ours() -> float:
         torch.manual_seed(0)
-        model = build(EstimatorSpec(arch, layout.input_dim, 1))
-        return train_round(model, recurrent, exs, [], cfg, 0).samples_per_second
+        return train_round(build(EstimatorSpec("mlp-narrow", layout.input_dim, 1)), False, exs, [], cfg,
+                           0).samples_per_second
 
     def bare() -> float:
-        # the same minibatches of the same tensors, nothing else
         torch.manual_seed(0)
-        model = build(EstimatorSpec(arch, layout.input_dim, 1))
+        model = build(EstimatorSpec("mlp-narrow", layout.input_dim, 1))
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         gen = torch.Generator().manual_seed(0)
         t0 = time.perf_counter()
-        n = 0
         for _ in range(epochs):
-            if recurrent:
-                perm = torch.randperm(len(exs), generator=gen)
-                for i in range(0, len(exs), cfg.batch_size):
-                    idx = perm[i:i + cfg.batch_size]
-                    loss = ((model(RX[idx]) - RY[idx][:, None, :]) ** 2).mean()
-                    opt.zero_grad()
-                    loss.backward()
-                    opt.step()
-                    n += len(idx) * RX.shape[1]
-            else:
-                perm = torch.randperm(X.shape[0], generator=gen)
-                for i in range(0, X.shape[0], cfg.batch_size):
-                    idx = perm[i:i + cfg.batch_size]
-                    loss = torch.nn.functional.mse_loss(model(X[idx]), Y[idx])
-                    opt.zero_grad()
-                    loss.backward()
-                    opt.step()
-                    n += len(idx)
-        return n / (time.perf_counter() - t0)
+            perm = torch.randperm(X.shape[0], generator=gen)
+            for i in range(0, X.shape[0], cfg.batch_size):
+                idx = perm[i:i + cfg.batch_size]
+                loss = torch.nn.functional.mse_loss(model(X[idx]), Y[idx])
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+        return X.shape[0] * epochs / (time.perf_counter() - t0)
 
-    ours(), bare()  # warm-up: lazy initialisation, allocator
-    o, b = [], []
+    o, b = _alternate(ours, bare, reps)
+    return {"train_round_samples_per_second": o, "bare_samples_per_second": b, "ratio_vs_bare": o / b}
+
+
+def _alternate(first, second, reps: int) -> tuple[float, float]:
+    """Medians of ``reps`` alternating calls of two rate functions (which goes first alternates too),
+    after one warm-up call of each, so that a burst of load on the shared machine does not land on
+    one side only."""
+    first(), second()
+    a, b = [], []
     for r in range(reps):
         if r % 2:
-            b.append(bare())
-            o.append(ours())
+            b.append(second())
+            a.append(first())
         else:
-            o.append(ours())
-            b.append(bare())
-    mo, mb = float(np.median(o)), float(np.median(b))
-    return {"arch": arch, "samples_per_second": mo, "bare_samples_per_second": mb, "ratio_vs_bare": mo / mb,
-            "repetitions": reps, "epochs": epochs, "batch_size": cfg.batch_size,
-            "samples_per_repetition": sum(len(e.x) for e in exs) * epochs}
+            a.append(first())
+            b.append(second())
+    return float(np.median(a)), float(np.median(b))
+
+
+def bench_learner(quick: bool = False, archs: tuple[str, ...] = ("mlp-wide", "mlp-narrow", "lstm", "gru")) -> dict:
+    """Each estimator's training steps (``estimator.fused``: the compiled loop, or the eager one
+    where JAX is missing) against the eager PyTorch loop on the same model, minibatches and Adam,
+    and against the arithmetic ceiling; all measured in this call. The top-level figures are
+    mlp-narrow's (the demo's estimator)."""
+    import copy
+
+    from ..estimator.fused import EagerTrainer, make_trainer
+
+    torch.set_num_threads(1)
+    reps = 3 if quick else 5
+    per: dict = {}
+    for arch in archs:
+        rng = np.random.default_rng(0)
+        model, recurrent, data, batches, samples = _learner_case(arch, quick, rng)
+        eager = EagerTrainer(copy.deepcopy(model), recurrent)
+        fast = make_trainer(copy.deepcopy(model), recurrent)
+
+        def rate(trainer):
+            def timed() -> float:
+                t0 = time.perf_counter()
+                _run(trainer, recurrent, data, batches)
+                return samples / (time.perf_counter() - t0)
+            return timed
+
+        t0 = time.perf_counter()
+        _run(fast, recurrent, data, batches)  # compiles (not timed below; _alternate warms up again)
+        first_call = time.perf_counter() - t0
+        f, e = _alternate(rate(fast), rate(eager), reps)
+        ceiling = _learner_ceiling(model, recurrent, 0.3 if quick else 1.0)
+        per[arch] = {
+            "backend": fast.backend, "batch_size": LEARNER_BATCH[arch], "steps_per_call": len(batches),
+            "samples_per_call": samples, "repetitions": reps,
+            "samples_per_second": f, "eager_samples_per_second": e, "ratio_vs_eager": f / e,
+            **ceiling, "ratio_vs_ceiling": f / ceiling["ceiling_samples_per_second"],
+            "eager_ratio_vs_ceiling": e / ceiling["ceiling_samples_per_second"],
+            "first_call_seconds": first_call,
+            "eager_profile_ms_per_step": _eager_profile(model, recurrent, data, batches, 3 if quick else 20),
+        }
+    out: dict = {"per_estimator": per}
+    top = per.get("mlp-narrow") or next(iter(per.values()))
+    for k in ("backend", "samples_per_second", "eager_samples_per_second", "ratio_vs_eager",
+              "ceiling_samples_per_second", "ratio_vs_ceiling"):
+        out[k] = top[k]
+    out["train_round"] = _train_round_vs_bare(quick)
+    return out
 
 
 def bench_store(quick: bool = False) -> dict:

@@ -59,6 +59,9 @@ class TrainConfig:
         val_scope: which trajectories the split draws from: ``all`` stored ones, or only the
             ``new`` ones of the round being trained (the authors' recurrent protocol).
         protocol: the run protocol these settings implement (recorded, not interpreted here).
+        backend: who runs the minibatch steps: ``auto`` (compiled JAX where it imports, else the
+            eager PyTorch loop), ``jax`` or ``eager``; the same steps and numbers within float
+            tolerance either way (tests/test_fused_training.py).
         seed: seeds the minibatch order.
     """
 
@@ -71,6 +74,7 @@ class TrainConfig:
     val_fraction: float = 0.2
     val_scope: str = "all"
     protocol: str = "early-stopping"
+    backend: str = "auto"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -141,6 +145,8 @@ class TrainReport:
     seconds: float
     gradient_steps: int = 0
     history: list[dict] = field(default_factory=list)
+    backend: str = "eager"
+    """Which trainer ran the steps: ``jax`` (compiled) or ``eager`` (estimator/fused.py)."""
 
     @property
     def samples_per_second(self) -> float:
@@ -244,9 +250,10 @@ def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val
     windows carry their trajectory's weight) instead of passes over the data; an epoch is then as
     many draws as there are items.
     """
+    from .fused import make_trainer
+
     t0 = time.perf_counter()
     gen = torch.Generator().manual_seed(int(round_seed) & 0x7FFFFFFF)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     train_all = list(train)
     if weights is not None and len(weights) != len(train_all):
         raise ValueError(f"{len(weights)} weights for {len(train_all)} training examples")
@@ -256,8 +263,15 @@ def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val
         raise ValueError("no training data: the store holds no trajectory on the training side of the split")
     n_train = sum(len(e.x) for e in train)
     n_val = sum(len(e.x) for e in val)
-    if not recurrent:
+    # the minibatch steps run in a trainer (compiled where JAX is there, else the eager loop): the
+    # same minibatches, losses and Adam as torch's loop (estimator/fused.py)
+    trainer = make_trainer(model, recurrent, cfg.lr, cfg.backend)
+    if recurrent:
+        xs, ys, ms = (t.numpy() for t in _pad(train))
+        step_weight = ms.sum(1)  # a trajectory's share of a step's loss: its real steps
+    else:
         X, Y = _stack_windows(train)
+        Xn, Yn = X.numpy(), Y.numpy()
 
     # predict-the-mean reference on the validation split (window-weighted)
     mean_ref = None
@@ -266,19 +280,11 @@ def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val
         vy_np = np.concatenate([np.broadcast_to(e.y, (len(e.x), e.y.shape[0])) for e in val])
         mean_ref = float(((vy_np - ty.mean(0)) ** 2).mean())
 
-    def step(idx: torch.Tensor) -> tuple[float, int]:
-        if recurrent:
-            x, y, m = _pad([train[j] for j in idx.tolist()])
-            se = ((model(x) - y[:, None, :]) ** 2).mean(-1)
-            loss = (se * m).sum() / m.sum()
-            w = int(m.sum())
-        else:
-            loss = nn.functional.mse_loss(model(X[idx]), Y[idx])
-            w = len(idx)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        return loss.item() * w, w
+    def run(batches: list[np.ndarray]) -> tuple[float, int]:
+        """Adam steps over ``batches``; (sum of loss x samples, samples), window- or step-weighted."""
+        losses = trainer.run_seq(xs, ys, ms, batches) if recurrent else trainer.run_mlp(Xn, Yn, batches)
+        w = np.array([step_weight[b].sum() if recurrent else len(b) for b in batches], np.float64)
+        return float((losses * w).sum()), int(w.sum())
 
     model.train()
     history: list[dict] = []
@@ -294,15 +300,14 @@ def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val
         return step_batches(n_items, cfg.batch_size, steps, gen)
 
     if cfg.steps > 0:
-        tot, cnt = 0.0, 0
-        for idx in batches(cfg.steps):
-            a, w = step(idx)
-            tot, cnt = tot + a, cnt + w
+        tot, cnt = run(list(batches(cfg.steps).numpy()))
+        trainer.write_back()
         train_loss = tot / max(cnt, 1)
         vl = loss_on(model, recurrent, val)
         return TrainReport(train_loss=train_loss, val_loss=vl, val_loss_predict_mean=mean_ref, epochs=None,
                            train_samples=n_train, val_samples=n_val, samples_processed=cnt,
-                           seconds=time.perf_counter() - t0, gradient_steps=cfg.steps, history=history)
+                           seconds=time.perf_counter() - t0, gradient_steps=cfg.steps, history=history,
+                           backend=trainer.backend)
 
     best: float | None = None
     best_state = None
@@ -312,13 +317,12 @@ def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val
     train_loss = float("nan")
     epoch = 0
     for epoch in range(1, cfg.max_epochs + 1):
-        tot, cnt = 0.0, 0
         perm = torch.randperm(n_items, generator=gen) if item_w is None else \
             weighted_batches(item_w, n_items, 1, gen)[0]
-        for i in range(0, n_items, cfg.batch_size):
-            a, w = step(perm[i:i + cfg.batch_size])
-            tot, cnt = tot + a, cnt + w
-            steps_taken += 1
+        epoch_batches = [perm[i:i + cfg.batch_size].numpy() for i in range(0, n_items, cfg.batch_size)]
+        tot, cnt = run(epoch_batches)
+        trainer.write_back()
+        steps_taken += len(epoch_batches)
         processed += cnt
         train_loss = tot / max(cnt, 1)
         vl = loss_on(model, recurrent, val)
@@ -338,4 +342,5 @@ def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val
         model.load_state_dict(best_state)
     return TrainReport(train_loss=train_loss, val_loss=best, val_loss_predict_mean=mean_ref, epochs=epoch,
                        train_samples=n_train, val_samples=n_val, samples_processed=processed,
-                       seconds=time.perf_counter() - t0, gradient_steps=steps_taken, history=history)
+                       seconds=time.perf_counter() - t0, gradient_steps=steps_taken, history=history,
+                       backend=trainer.backend)

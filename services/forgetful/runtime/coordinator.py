@@ -314,6 +314,7 @@ class Run:
                     "alpha_losses": tr.get("alpha_losses"), "train_loss": tr.get("train_loss"),
                     "val_loss": tr.get("val_loss"), "val_loss_predict_mean": tr.get("val_loss_predict_mean"),
                     "epochs": tr.get("epochs"), "gradient_steps": tr.get("gradient_steps"),
+                    "train_backend": tr.get("train_backend"),
                     "deployment_loss": None,
                     "loss_by_origin_round": {str(k): v for k, v in tr.get("loss_by_origin_round", {}).items()},
                     "weights_version": r,

@@ -21,7 +21,8 @@ def test_bench_all_quick_reports_positive_figures(tmp_path) -> None:
                     "ratio_vs_naive", "inference_only_steps_per_second_1", "raw_gymnasium_copies_steps_per_second_1",
                     "matmul_only_steps_per_second_1", "ceiling_ratio_vs_raw", "matmul_ceiling_ratio_vs_raw",
                     "ratio_1_actor_vs_ceiling"],
-        "learner": ["samples_per_second", "bare_samples_per_second", "ratio_vs_bare"],
+        "learner": ["samples_per_second", "eager_samples_per_second", "ratio_vs_eager", "ceiling_samples_per_second",
+                    "ratio_vs_ceiling"],
         "store": ["ingest_mb_per_second", "raw_mb_per_second", "ratio_vs_raw", "delete_half_of_100k_seconds"],
         "run": ["seconds", "collect", "train", "publish", "delete", "evaluate"],
     }
@@ -37,6 +38,28 @@ def test_bench_all_quick_reports_positive_figures(tmp_path) -> None:
     # a ceiling is a ratio in (0, 1): raw_time / (raw_time + network_time)
     for k in ("ceiling_ratio_vs_raw", "matmul_ceiling_ratio_vs_raw"):
         assert 0 < res["rollout"][k] < 1, (k, res["rollout"][k])
+
+
+def test_bench_learner_quick_reports_every_estimator() -> None:
+    """Each estimator's compiled loop against the eager loop and the arithmetic ceiling, measured
+    in the same call (figures present and positive, never a time)."""
+    p = subprocess.run([sys.executable, "-m", "forgetful.cli", "bench", "learner", "--quick", "--json"],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads(p.stdout)["learner"]
+    assert set(res["per_estimator"]) == {"mlp-wide", "mlp-narrow", "lstm", "gru"}
+    for arch, fig in res["per_estimator"].items():
+        for k in ("samples_per_second", "eager_samples_per_second", "ratio_vs_eager", "ceiling_samples_per_second",
+                  "ratio_vs_ceiling", "gmacs_per_second", "macs_per_sample"):
+            assert isinstance(fig[k], (int, float)) and fig[k] > 0, (arch, k, fig[k])
+        assert fig["backend"] in ("jax", "eager"), fig["backend"]
+        assert fig["samples_per_second"] * fig["steps_per_call"] > 0
+        if fig["backend"] == "jax" and arch in ("lstm", "gru"):  # several runs' estimators trained together
+            assert fig["group_samples_per_second"] > 0 and fig["group_ratio_vs_eager"] > 0, fig
+        prof = fig["eager_profile_ms_per_step"]
+        assert all(prof[k] > 0 for k in ("forward_loss", "backward", "adam_step")), (arch, prof)
+    for k in ("train_round_samples_per_second", "bare_samples_per_second", "ratio_vs_bare"):
+        assert res["train_round"][k] > 0, (k, res["train_round"][k])
 
 
 def test_bench_rejects_unknown_part() -> None:

@@ -13,7 +13,7 @@ import torch
 
 from forgetful.errors import ForgetfulError
 from forgetful.estimator.features import HistoryLayout
-from forgetful.estimator.fused import EagerTrainer, FastTrainer, jax_available, make_trainer
+from forgetful.estimator.fused import EagerTrainer, FastTrainer, GroupTrainer, jax_available, make_trainer
 from forgetful.estimator.models import ARCHITECTURES, EstimatorSpec, build
 from forgetful.estimator.weights import EstimatorIdentity, load_weights, serialise
 
@@ -127,6 +127,25 @@ def test_written_back_weights_load_as_the_rollout_actors_load_them() -> None:
     fast.read_module()
     fast.write_back()
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+
+
+def test_a_group_of_runs_trains_each_model_as_the_eager_loop_would() -> None:
+    """Two runs' LSTMs, each with its own data and minibatches (one of shorter trajectories),
+    trained in one compiled call: each equals its own eager loop."""
+    rng = np.random.default_rng(4)
+    torch.manual_seed(4)
+    models = [build(EstimatorSpec("lstm", D, F)) for _ in range(2)]
+    data = [_trajectories(rng, 12), _trajectories(rng, 12, T=80)]
+    batches = [[rng.permutation(12)[:2] for _ in range(8)] for _ in range(2)]
+    ref = [EagerTrainer(copy.deepcopy(m), True) for m in models]
+    group = GroupTrainer([copy.deepcopy(m) for m in models], True)
+    lg = group.run_seq(data, batches)
+    group.write_back()
+    for k in range(2):
+        le = ref[k].run_seq(*data[k], batches[k])
+        _assert_same_round("lstm", ref[k].model, group.trainers[k].model, le, lg[k])
+    with pytest.raises(ForgetfulError, match="same number of steps"):
+        group.run_seq(data, [batches[0], batches[1][:3]])
 
 
 def test_make_trainer_backends_and_refusals() -> None:

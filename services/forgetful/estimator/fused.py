@@ -320,8 +320,9 @@ _COMPILED: dict = {}
 
 
 def _chunk_fn(model: nn.Module, recurrent: bool, lr: float):
-    """A jitted ``(params, (m, v), step_scalars, *data) -> (params, (m, v), losses)`` scanning
-    its steps, cached per architecture and learning rate (jit then caches per shape)."""
+    """Jitted ``(params, (m, v), step_size, bc2_sqrt, *data) -> (params, (m, v), losses)`` scanning
+    its steps, for one model and (vmapped) for a group; cached per architecture and learning rate
+    (jit then caches per shape)."""
     key = (_structure_key(model, recurrent), float(lr))
     if key in _COMPILED:
         return _COMPILED[key]
@@ -352,13 +353,14 @@ def _chunk_fn(model: nn.Module, recurrent: bool, lr: float):
         p = tmap(lambda p_, m_, v_: p_ - step_size * (m_ / (jnp.sqrt(v_) / bc2_sqrt + EPS)), p, m, v)
         return (p, (m, v)), loss
 
-    @jax.jit
-    def run(p, s, *data):
-        (p, s), losses = jax.lax.scan(body, (p, s), data)
+    def run(p, s, step_size, bc2_sqrt, *data):
+        (p, s), losses = jax.lax.scan(body, (p, s), (step_size, bc2_sqrt, *data))
         return p, s, losses
 
-    _COMPILED[key] = run
-    return run
+    # one run, and several runs' models of this architecture at once (stacked on a leading axis;
+    # the step scalars are shared, since every model of a group takes the same number of steps)
+    _COMPILED[key] = (jax.jit(run), jax.jit(jax.vmap(run, in_axes=(0, 0, None, None) + (0,) * 3)))
+    return _COMPILED[key]
 
 
 #: torch.optim.Adam's defaults
@@ -397,7 +399,7 @@ class FastTrainer:
                                  "make_trainer falls back to EagerTrainer")
         self._jax, self._jnp = mods
         self.model, self.recurrent, self.lr, self.dtype = model, recurrent, float(lr), np.dtype(dtype)
-        self._run = _chunk_fn(model, recurrent, lr)
+        self._run = _chunk_fn(model, recurrent, lr)[0]
         self._cpu = self._jax.devices("cpu")[0]
         self.read_module()
         zeros = {n: self._jax.device_put(np.zeros(p.shape, self.dtype), self._cpu) for n, p in self._params.items()}
@@ -445,6 +447,85 @@ class FastTrainer:
             # the padded trajectories of a short batch: index 0 with mask 0 (no weight in the loss)
             out.append(self._scan((x[ii, :t], y[ii], m[ii, :t] * ww[:, :, None])))
         return np.concatenate([np.asarray(o, np.float64) for o in out]) if out else np.zeros(0)
+
+
+class GroupTrainer:
+    """Several runs' estimators of one architecture trained together: each model takes its own
+    steps on its own data, exactly as its own :class:`FastTrainer` would, but all models' steps
+    run in one compiled call (``jax.vmap`` over the models), so the fixed cost of each step (the
+    sequential time loop of a recurrent model at a batch of 2) is paid once for the group.
+
+    ``run_mlp(data, batches)`` and ``run_seq(data, batches)`` take one ``(X, Y)`` or ``(x, y, m)``
+    and one batch list per model; every model must take the same number of steps.
+    """
+
+    backend = "jax-group"
+
+    def __init__(self, models: Sequence[nn.Module], recurrent: bool, lr: float = 1e-3):
+        if not models:
+            raise ForgetfulError("a training group needs at least one model")
+        keys = {_structure_key(m, recurrent) for m in models}
+        if len(keys) != 1:
+            raise ForgetfulError("a training group's models must share one architecture and size")
+        self.trainers = [FastTrainer(m, recurrent, lr) for m in models]
+        self._jax, self._jnp = self.trainers[0]._jax, self.trainers[0]._jnp
+        self._run = _chunk_fn(models[0], recurrent, lr)[1]
+        self.recurrent = recurrent
+        stack = lambda trees: {k: self._jnp.stack([t[k] for t in trees]) for k in trees[0]}  # noqa: E731
+        self._params = stack([t._params for t in self.trainers])
+        self._state = (stack([t._state[0] for t in self.trainers]), stack([t._state[1] for t in self.trainers]))
+        self.steps = 0
+
+    def write_back(self) -> None:
+        for i, t in enumerate(self.trainers):
+            t._params = {k: v[i] for k, v in self._params.items()}
+            t.write_back()
+
+    def _scan(self, parts: Sequence[np.ndarray]) -> np.ndarray:
+        n = parts[0].shape[1]
+        t = np.arange(self.steps + 1, self.steps + n + 1, dtype=np.float64)
+        step_size = (self.trainers[0].lr / (1.0 - BETAS[0] ** t)).astype(np.float32)
+        bc2_sqrt = np.sqrt(1.0 - BETAS[1] ** t).astype(np.float32)
+        self._params, self._state, losses = self._run(self._params, self._state, step_size, bc2_sqrt, *parts)
+        self.steps += n
+        return np.asarray(losses, np.float64)  # (models, steps)
+
+    def _batches(self, batches) -> list[tuple[np.ndarray, np.ndarray]]:
+        out = [_as_batches(b) for b in batches]
+        if len(out) != len(self.trainers) or len({i.shape[0] for i, _ in out}) != 1:
+            raise ForgetfulError(f"a training group of {len(self.trainers)} models needs one batch list per "
+                                 f"model, all of the same number of steps")
+        width = max(i.shape[1] for i, _ in out)
+        return [(np.pad(i, ((0, 0), (0, width - i.shape[1]))), np.pad(w, ((0, 0), (0, width - w.shape[1]))))
+                for i, w in out]
+
+    def run_mlp(self, data, batches) -> np.ndarray:
+        data = [(np.asarray(X, np.float32), np.asarray(Y, np.float32)) for X, Y in data]
+        bw = self._batches(batches)
+        out = []
+        for a, n in _chunks(len(bw[0][0])):
+            parts = [(X[i[a:a + n]], Y[i[a:a + n]], w[a:a + n]) for (X, Y), (i, w) in zip(data, bw)]
+            out.append(self._scan([np.stack(p) for p in zip(*parts)]))
+        return np.concatenate(out, axis=1) if out else np.zeros((len(data), 0))
+
+    def run_seq(self, data, batches) -> np.ndarray:
+        data = [tuple(np.asarray(a, np.float32) for a in d) for d in data]
+        bw = self._batches(batches)
+        T = max(x.shape[1] for x, _, _ in data)
+        out = []
+        for a, n in _chunks(len(bw[0][0])):
+            need = max(int(m.sum(1)[i[a:a + n]].max()) for (_, _, m), (i, _) in zip(data, bw))
+            t = min(T, -(-need // SEQ_BUCKET) * SEQ_BUCKET)
+            parts = []
+            for (x, y, m), (i, w) in zip(data, bw):
+                ii = i[a:a + n]
+                xb, mb = x[ii, :t], m[ii, :t] * w[a:a + n][:, :, None]
+                if xb.shape[2] < t:  # a model whose trajectories are all shorter than the group's
+                    xb = np.pad(xb, ((0, 0), (0, 0), (0, t - xb.shape[2]), (0, 0)))
+                    mb = np.pad(mb, ((0, 0), (0, 0), (0, t - mb.shape[2])))
+                parts.append((xb, y[ii], mb))
+            out.append(self._scan([np.stack(p) for p in zip(*parts)]))
+        return np.concatenate(out, axis=1) if out else np.zeros((len(data), 0))
 
 
 def make_trainer(model: nn.Module, recurrent: bool, lr: float = 1e-3, backend: str = "auto"):

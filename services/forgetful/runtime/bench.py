@@ -555,6 +555,31 @@ def _alternate(first, second, reps: int) -> tuple[float, float]:
     return float(np.median(a)), float(np.median(b))
 
 
+#: recurrent models trained together in the group figure (several runs' estimators in one call)
+GROUP_RUNS = 4
+
+
+def _group_figures(model, data: tuple, batches, samples: int, eager_rate, reps: int) -> dict:
+    """``GROUP_RUNS`` copies of a recurrent estimator (as if of as many runs, each with its own
+    minibatches) trained together by ``fused.GroupTrainer``, against the eager loop training one."""
+    import copy
+
+    from ..estimator.fused import GroupTrainer
+
+    rng = np.random.default_rng(1)
+    group = GroupTrainer([copy.deepcopy(model) for _ in range(GROUP_RUNS)], True)
+    own = [batches] + [rng.permutation(batches.reshape(-1)).reshape(batches.shape) for _ in range(GROUP_RUNS - 1)]
+
+    def timed() -> float:
+        t0 = time.perf_counter()
+        group.run_seq([data] * GROUP_RUNS, own)
+        return GROUP_RUNS * samples / (time.perf_counter() - t0)
+
+    g, e = _alternate(timed, eager_rate, reps)
+    return {"group_runs": GROUP_RUNS, "group_samples_per_second": g, "group_eager_samples_per_second": e,
+            "group_ratio_vs_eager": g / e}
+
+
 def bench_learner(quick: bool = False, archs: tuple[str, ...] = ("mlp-wide", "mlp-narrow", "lstm", "gru")) -> dict:
     """Each estimator's training steps (``estimator.fused``: the compiled loop, or the eager one
     where JAX is missing) against the eager PyTorch loop on the same model, minibatches and Adam,
@@ -585,14 +610,21 @@ def bench_learner(quick: bool = False, archs: tuple[str, ...] = ("mlp-wide", "ml
         first_call = time.perf_counter() - t0
         f, e = _alternate(rate(fast), rate(eager), reps)
         ceiling = _learner_ceiling(model, recurrent, 0.3 if quick else 1.0)
+        group = {}
+        if recurrent and fast.backend == "jax":
+            group = _group_figures(model, data, batches, samples, rate(eager), reps)
         per[arch] = {
             "backend": fast.backend, "batch_size": LEARNER_BATCH[arch], "steps_per_call": len(batches),
             "samples_per_call": samples, "repetitions": reps,
             "samples_per_second": f, "eager_samples_per_second": e, "ratio_vs_eager": f / e,
             **ceiling, "ratio_vs_ceiling": f / ceiling["ceiling_samples_per_second"],
             "eager_ratio_vs_ceiling": e / ceiling["ceiling_samples_per_second"],
+            # the most any executor could gain over the eager loop here: a ratio_vs_eager target
+            # above this one cannot be met on this core
+            "ceiling_ratio_vs_eager": ceiling["ceiling_samples_per_second"] / e,
             "first_call_seconds": first_call,
             "eager_profile_ms_per_step": _eager_profile(model, recurrent, data, batches, 3 if quick else 20),
+            **group,
         }
     out: dict = {"per_estimator": per}
     top = per.get("mlp-narrow") or next(iter(per.values()))

@@ -160,3 +160,14 @@ def test_make_trainer_backends_and_refusals() -> None:
         FastTrainer(odd, False)
     with pytest.raises(ForgetfulError, match="empty minibatch"):
         FastTrainer(model, False).run_mlp(np.zeros((4, D), np.float32), np.zeros((4, F), np.float32), [[0, 1], []])
+
+
+def test_without_jax_the_eager_loop_is_used(monkeypatch) -> None:
+    import forgetful.estimator.fused as fused
+
+    monkeypatch.setattr(fused, "_JAX", False)  # as if the import had failed
+    model = build(EstimatorSpec("gru", D, F))
+    assert not fused.jax_available()
+    assert make_trainer(model, True).backend == "eager"
+    with pytest.raises(ForgetfulError, match="needs jax"):
+        FastTrainer(model, True)

@@ -15,6 +15,11 @@ the caller's, whichever executor runs them.
   (``nn.Sequential`` of ``Linear``/``ReLU``; one-layer ``nn.LSTM``/``nn.GRU`` with torch's gate
   order and biases, then a ``Linear`` head), so there is one definition of each architecture and
   the weights file the rollout actors load is the module's own ``state_dict``.
+  Adam is torch's, operation for operation, with its bias corrections in double precision (as
+  torch computes them), so the two agree to float rounding (optax's float32 bias corrections
+  do not: 1e-3 apart after 200 MLP steps).
+* :class:`GroupTrainer` trains several runs' models of one architecture in one compiled call
+  (``jax.vmap``), each exactly as its own ``FastTrainer``.
 * :func:`make_trainer` returns a ``FastTrainer`` where JAX imports, else an
   ``EagerTrainer``; ``trainer.backend`` says which ran.
 

@@ -60,6 +60,8 @@ def test_bench_learner_quick_reports_every_estimator() -> None:
         assert all(prof[k] > 0 for k in ("forward_loss", "backward", "adam_step")), (arch, prof)
     for k in ("train_round_samples_per_second", "bare_samples_per_second", "ratio_vs_bare"):
         assert res["train_round"][k] > 0, (k, res["train_round"][k])
+    if res["backend"] == "jax":  # a fresh learner process, empty compilation cache, then a filled one
+        assert res["first_round_seconds"]["cold"] > 0 and res["first_round_seconds"]["cached"] > 0
 
 
 def test_bench_rejects_unknown_part() -> None:

@@ -153,7 +153,28 @@ def _import_jax():
             _JAX = False
         else:
             _JAX = (jax, jnp)
+            _persistent_cache(jax)
     return _JAX or None
+
+
+#: Environment variable (documented for users): where compiled training loops are kept between
+#: processes (default ``~/.cache/forgetful/jax``; ``off`` disables the cache).
+CACHE_ENV = "FORGETFUL_JAX_CACHE"
+
+
+def _persistent_cache(jax) -> None:
+    """Keep compiled loops on disk: every run's learner is a new process, and compiling a loop
+    takes 3-5 s (an MLP) where a cached one loads in well under a second (docs/benchmarks.md)."""
+    where = os.environ.get(CACHE_ENV) or os.path.join(os.path.expanduser("~"), ".cache", "forgetful", "jax")
+    if where == "off":
+        return
+    try:
+        os.makedirs(where, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", where)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    except (OSError, AttributeError, ValueError):  # unwritable home, or a JAX without the options
+        pass
 
 
 def jax_available() -> bool:

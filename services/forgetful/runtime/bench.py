@@ -632,7 +632,36 @@ def bench_learner(quick: bool = False, archs: tuple[str, ...] = ("mlp-wide", "ml
               "ceiling_samples_per_second", "ratio_vs_ceiling"):
         out[k] = top[k]
     out["train_round"] = _train_round_vs_bare(quick)
+    if top["backend"] == "jax":
+        out["first_round_seconds"] = _first_round_cold_vs_cached()
     return out
+
+
+_FIRST_ROUND = """
+import sys, time
+import numpy as np
+from forgetful.estimator.models import EstimatorSpec, build
+from forgetful.estimator.training import Example, TrainConfig, train_round
+rng = np.random.default_rng(0)
+ex = [Example(rng.normal(size=(200, 23)).astype(np.float32), rng.normal(size=2).astype(np.float32)) for _ in range(50)]
+t0 = time.perf_counter()
+train_round(build(EstimatorSpec("mlp-narrow", 23, 2)), False, ex, [], TrainConfig.for_run("fixed-steps", "mlp-narrow"), 0)
+print(time.perf_counter() - t0)
+"""
+
+
+def _first_round_cold_vs_cached() -> dict:
+    """The first ``train_round`` (mlp-narrow, 200 fixed steps) of a fresh process with an empty
+    compilation cache and then with the cache the first process filled: what a run's new learner
+    process pays to compile, and what the persistent cache saves it."""
+    import subprocess
+    import sys
+
+    with tempfile.TemporaryDirectory(prefix="fg-jax-cache-") as d:
+        env = {**os.environ, "FORGETFUL_JAX_CACHE": d}
+        got = [float(subprocess.run([sys.executable, "-c", _FIRST_ROUND], env=env, capture_output=True, text=True,
+                                    check=True, timeout=600).stdout.split()[-1]) for _ in range(2)]
+    return {"cold": got[0], "cached": got[1]}
 
 
 def bench_store(quick: bool = False) -> dict:

@@ -6,7 +6,8 @@ of the real code are timed in this process, without Redis or Ray (a detached rol
 - acting: steps per second of K(phi(history)) over ``envs_per_actor`` copies (collection with the
   estimator in the loop, ``store=False``), and the mean episode length it met;
 - training: seconds per gradient step of the run's protocol on those trajectories (a short
-  ``train_round``), and the windows per second of scoring the store (deployment loss and loss by
+  ``train_round`` after one that compiles it: a run's learner loads compiled loops from the disk
+  cache, estimator/fused.py), and the windows per second of scoring the store (deployment loss and loss by
   origin round read every stored window once per round);
 - evaluation: seconds per deterministic episode of the evaluation protocol, timed on one wave of
   episodes as wide as a run's actor evaluates at once (J* and the baselines from the artifact
@@ -32,9 +33,10 @@ import numpy as np
 
 from ..runtime.config import RunConfig
 
-#: Steps timed per acting measurement and gradient steps per training measurement.
+#: Steps timed per acting measurement and gradient steps per training measurement (64 + 8: the
+#: chunk lengths a 200-step round compiles, so the timed call runs already-compiled code).
 ACT_STEPS = 2000
-TRAIN_STEPS = 40
+TRAIN_STEPS = 72
 PHASES = ("collect", "train", "score", "evaluate")
 
 
@@ -72,7 +74,7 @@ def measure(cfg: RunConfig) -> Rates:
                            policy.train_contexts().values)
     try:
         worker.apply_weights(1, *serialise(worker.model, worker.ident, version=1, round_=1))
-        worker.collect(2, min(200, ACT_STEPS), store=False)  # warm-up: first calls allocate
+        worker.collect(2, ACT_STEPS // 2, store=False)  # warm-up: first calls allocate
         rep = worker.collect(2, ACT_STEPS, store=False)
     finally:
         worker.close()
@@ -84,8 +86,9 @@ def measure(cfg: RunConfig) -> Rates:
     tcfg = cfg.train_config()
     short = type(tcfg)(**{**tcfg.__dict__, "steps": TRAIN_STEPS})
     torch.set_num_threads(1)
+    train_round(model, worker.ident.spec.recurrent, ex, [], short, round_seed=0)  # compiles (once per process)
     t0 = time.perf_counter()
-    train_round(model, worker.ident.spec.recurrent, ex, [], short, round_seed=0)
+    train_round(model, worker.ident.spec.recurrent, ex, [], short, round_seed=1)
     step_s = (time.perf_counter() - t0) / TRAIN_STEPS
     t1 = time.perf_counter()
     loss_on(model, worker.ident.spec.recurrent, ex)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -9,6 +10,7 @@ import socket
 import subprocess
 import time
 import urllib.request
+from pathlib import Path
 
 import psutil
 import pytest
@@ -248,3 +250,72 @@ def test_serve_on_a_busy_port_is_a_clear_error():
             new().serve(busy)
     with pytest.raises(ForgetfulError, match="70000"):
         new().serve(70000)
+
+
+def test_corrupt_entries_tally_counts_what_is_new_and_survives_a_reader_restart():
+    m = new()
+    s = lambda: m.sample("forgetful_store_corrupt_entries_total")  # noqa: E731
+    m.corrupt_entries_tally("learner", 0)
+    assert s() == 0
+    m.corrupt_entries_tally("learner", 2)  # round 1: the learner skipped 2 entries
+    m.corrupt_entries_tally("learner", 2)  # round 2: nothing new
+    assert s() == 2
+    m.corrupt_entries_tally("learner", 5)  # round 3: 3 more
+    assert s() == 5
+    m.corrupt_entries_tally("learner", 1)  # a restarted learner counts from zero again
+    assert s() == 6
+    m.corrupt_entries_tally("other-reader", 4)  # readers are tallied apart
+    assert s() == 10
+    with pytest.raises(ForgetfulError, match="corrupt entries tally.*-1"):
+        m.corrupt_entries_tally("learner", -1)
+    assert s() == 10
+
+
+RULES = Path(__file__).resolve().parents[1] / "deploy" / "prometheus" / "rules" / "forgetful.yml"
+
+
+def _scraped(m: RunMetrics, name: str) -> tuple[str, float]:
+    """The one sample ``name`` of ``m``'s exposition as a promtool series selector and its value."""
+    found = [smp for fam in text_string_to_metric_families(m.exposition().decode()) for smp in fam.samples
+             if smp.name == name]
+    assert len(found) == 1, found
+    labels = ",".join(f'{k}="{v}"' for k, v in sorted(found[0].labels.items()))
+    return f"{name}{{{labels}}}", found[0].value
+
+
+def test_corrupt_entries_alert_fires_on_the_series_runmetrics_exports(tmp_path):
+    """The alert ForgetfulCorruptStoreEntries of deploy/prometheus/rules evaluated by promtool on
+    what RunMetrics exposes, scraped once a minute: silent while nothing is skipped, firing once a
+    learner's tally rises (with the increase in its description), silent again 10 minutes later."""
+    promtool = _promtool()
+    m = new()
+    tallies = {3: 2, 4: 2, 6: 1}  # minute -> the learner's corrupt_skipped (minute 6: a restarted learner)
+    series, values = None, []
+    for minute in range(20):
+        if minute in tallies:
+            m.corrupt_entries_tally("learner", tallies[minute])
+        series, v = _scraped(m, "forgetful_store_corrupt_entries_total")
+        values.append(v)
+    assert values[:3] == [0, 0, 0] and values[3:6] == [2, 2, 2] and values[6:] == [3] * 14
+    labels = {**BASE, "severity": "warning"}
+    firing = lambda n: [{"exp_labels": labels, "exp_annotations": {  # noqa: E731
+        "summary": f"run {BASE['run_id']}: readers skipped corrupt store entries",
+        "description": f"{n} store entries failed to decode or validate in 10 minutes."}}]
+    test = {
+        "rule_files": [str(RULES)],
+        "evaluation_interval": "1m",
+        "tests": [{
+            "interval": "1m",
+            "input_series": [{"series": series, "values": " ".join(f"{v:g}" for v in values)}],
+            "alert_rule_test": [
+                {"eval_time": "2m", "alertname": "ForgetfulCorruptStoreEntries", "exp_alerts": []},
+                {"eval_time": "5m", "alertname": "ForgetfulCorruptStoreEntries", "exp_alerts": firing(2)},
+                {"eval_time": "8m", "alertname": "ForgetfulCorruptStoreEntries", "exp_alerts": firing(3)},
+                {"eval_time": "19m", "alertname": "ForgetfulCorruptStoreEntries", "exp_alerts": []},
+            ],
+        }],
+    }
+    f = tmp_path / "corrupt_alert_test.yml"
+    f.write_text(json.dumps(test))  # JSON is YAML
+    r = subprocess.run([promtool, "test", "rules", str(f)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr

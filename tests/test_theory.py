@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from forgetful.errors import ForgetfulError
-from forgetful.experiments import digits as G
+from forgetful.theory import digits as G
 from forgetful.theory import ridge as R
 
 

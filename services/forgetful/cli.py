@@ -41,9 +41,8 @@ def envs_cmd(as_json: bool = typer.Option(False, "--json", help="Print JSON inst
     Console().print(t)
 
 
-# Sub-command registration: each room keeps its own commands; they are attached here.
-# (keep this marker line: helpers add registrations below it)
-# -- registrations --
+# Sub-commands: each package keeps its own commands in its cli.py (parsing only, heavy imports
+# inside the commands); they are all attached here.
 from .experiments.cli import report_cmd, sweep_cmd  # noqa: E402
 
 app.command("sweep")(sweep_cmd)

@@ -67,8 +67,9 @@ class RunMetrics:
     """Metrics of one run, served over HTTP for Prometheus and readable back in tests.
 
     Thread-safe: `prometheus_client` metrics lock internally, and the local state (origin rounds
-    ever exported, last weights version) is guarded by a lock. Pass ``registry`` only to collect
-    into a registry of your own; two instances cannot share one (their series would clash).
+    ever exported, last weights version, readers' corrupt-entry tallies) is guarded by a lock.
+    Pass ``registry`` only to collect into a registry of your own; two instances cannot share one
+    (their series would clash).
     """
 
     def __init__(self, run_id: str, env: str, estimator: str, strategy: str,
@@ -82,6 +83,7 @@ class RunMetrics:
         self._lock = threading.Lock()
         self._origin_rounds: set[int] = set()
         self._last_version = 0
+        self._corrupt_tallies: dict[str, int] = {}
         self._server = None
         self._thread: threading.Thread | None = None
         r, b = self.registry, BASE_LABELS
@@ -213,6 +215,20 @@ class RunMetrics:
     def corrupt_entries(self, n: int) -> None:
         """Add ``n`` store entries that readers skipped as undecodable or invalid."""
         self._corrupt.labels(**self._base).inc(_nonneg("corrupt entries", n))
+
+    def corrupt_entries_tally(self, reader: str, total: int) -> None:
+        """Record ``reader``'s running tally of skipped store entries (the learner's
+        ``corrupt_skipped``, which is :attr:`TrajectoryStore.skipped_corrupt` of its store object).
+
+        The counter rises by what the tally gained since ``reader``'s last call. A tally below the
+        last one means the reader started again from zero (a restarted actor has a new store
+        object), so all of it is new: the same rule Prometheus applies to a counter that resets.
+        """
+        total = _nonneg("corrupt entries tally", total)
+        with self._lock:
+            last = self._corrupt_tallies.get(reader, 0)
+            self._corrupt_tallies[reader] = total
+        self._corrupt.labels(**self._base).inc(total - last if total >= last else total)
 
     def store_composition(self, by_origin_round: Mapping[int, int]) -> None:
         """Set the store's holdings by origin round (keys: ints or decimal strings); rounds exported

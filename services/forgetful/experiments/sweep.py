@@ -230,7 +230,10 @@ class SweepOptions:
         parallel: runs at once (0: the file's ``parallel``, else half the cores, at least 1).
         keep_data: keep a finished run's trajectories in Redis (default: dropped once result.json is written).
         report: write ``tables.md`` and plots at the end.
-        retry_failed: start runs again whose previous attempt failed (they are retried by default).
+
+    A sweep started again on the same ``out`` skips every run that has its ``result.json`` and
+    launches all the others, those whose earlier attempt failed included (from their ``state.json``
+    where one exists); no option leaves failed runs out.
     """
 
     out: Path

@@ -1,6 +1,6 @@
 """``forgetful theory``: the ridge-regression deletion analysis and the digits exclusion experiment.
 
-Parsing only; the work is in :mod:`forgetful.theory.ridge` and :mod:`forgetful.experiments.digits`.
+Parsing only; the work is in :mod:`forgetful.theory.ridge` and :mod:`forgetful.theory.digits`.
 """
 
 from __future__ import annotations
@@ -130,7 +130,7 @@ def digits_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print the result JSON instead of the table."),
 ) -> None:
     """The supervised exclusion experiment on scikit-learn's digits: full data against 5% excluded."""
-    from ..experiments.digits import DigitsConfig, digits_table_markdown, run_digits, write_digits
+    from .digits import DigitsConfig, digits_table_markdown, run_digits, write_digits
 
     if seeds < 1:
         raise ForgetfulError(f"--seeds = {seeds} is invalid: need at least 1")

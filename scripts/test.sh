@@ -1,5 +1,9 @@
 #!/usr/bin/env bash
 # Set up everything the test suite needs, then run it. Used verbatim by .ci/run.
+#   bash scripts/test.sh            the whole suite: every test but the full Brax check, then that
+#                                   check on its own (its budget printed)
+#   bash scripts/test.sh ARGS...    pytest ARGS (the full Brax check only if ARGS select -m brax_full)
+# Either way pytest prints the 15 slowest tests, and exits 5 (a failure here) when it collects none.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -17,4 +21,10 @@ if [ ${#missing[@]} -gt 0 ]; then
 fi
 # A private Ray temp dir: tests never touch /tmp/ray of the user.
 export RAY_TMPDIR=${RAY_TMPDIR:-$(mktemp -d /tmp/forgetful-ray-XXXX)}
-exec .venv/bin/python -m pytest "$@"
+pytest=(.venv/bin/python -m pytest --durations=15)
+if [ $# -gt 0 ]; then
+  exec "${pytest[@]}" "$@"
+fi
+"${pytest[@]}"
+echo "--- the full Brax check (-m brax_full), once"
+exec "${pytest[@]}" -m brax_full

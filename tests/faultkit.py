@@ -7,11 +7,7 @@ from __future__ import annotations
 
 import os
 import signal
-import threading
-import time
 from pathlib import Path
-
-import psutil
 
 from forgetful.envs import get_spec
 from forgetful.errors import ForgetfulError
@@ -55,52 +51,84 @@ def tiny_cli_args(cfg: RunConfig) -> list[str]:
             "--run-id", cfg.run_id]
 
 
-class ProcessKiller(threading.Thread):
-    """SIGKILLs the first process below this one whose title starts with ``title`` once armed.
+# -- faults fired from inside Ray workers, at named points ----------------------------------------
+#
+# The module-scoped Ray cluster of the fault tests (conftest.py) starts every worker with
+# :func:`install_fault_points` as its ``worker_process_setup_hook`` (a public Ray API). It wraps two
+# store methods in that worker so that, at a named point of a named round, the worker fires the
+# fault armed for it: SIGKILL itself (dies in the middle of the Ray call it is serving) or SIGKILL
+# another process (redis-server). Nothing fires unless the test armed that point, so the other
+# tests on the cluster run untouched.
+#
+# Points (the round is the one the call serves):
+#   ``collect``  RolloutWorker.collect, its first store write of the round (every environment step
+#                of its share taken, nothing written yet);
+#   ``train``    Learner.train, right after it read its training set (nothing trained or published).
 
-    Ray names a worker process ``ray::Class.method`` while it runs that method, so a match is a
-    process caught in the middle of that call.
-    """
-
-    def __init__(self, title: str, timeout: float = 180.0):
-        super().__init__(daemon=True)
-        self.title, self.timeout = title, timeout
-        self.armed, self.done = threading.Event(), threading.Event()
-        self.killed: int | None = None
-        self.seen_titles: set[str] = set()
-
-    def run(self) -> None:
-        me = psutil.Process()
-        deadline = time.monotonic() + self.timeout
-        self.armed.wait(self.timeout)
-        while time.monotonic() < deadline and not self.done.is_set():
-            for p in me.children(recursive=True):
-                try:
-                    cmd = " ".join(p.cmdline())
-                except psutil.Error:
-                    continue
-                if cmd.startswith("ray::"):
-                    self.seen_titles.add(cmd.split()[0])
-                if cmd.startswith(self.title):
-                    os.kill(p.pid, signal.SIGKILL)
-                    self.killed = p.pid
-                    self.done.set()
-                    return
-            time.sleep(0.003)
+#: Environment variable (set in the cluster's runtime_env) naming the folder that holds armed faults.
+FAULTS_ENV = "FGTEST_FAULT_DIR"
 
 
-def arm_on(message_part: str, *events: threading.Event):
-    """A progress callback that sets ``events`` when a message containing ``message_part`` appears."""
-    seen: list[str] = []
+def arm(fault_dir: Path, point: str, round_: int, target: int | None = None) -> Path:
+    """Arm ``point`` of round ``round_``: the first worker to reach it SIGKILLs ``target`` (a pid),
+    or itself when ``target`` is None. Fires once; :func:`fired` says which process fired it."""
+    f = Path(fault_dir) / f"{point}@{round_}"
+    f.write_text("self" if target is None else str(int(target)))
+    return f
 
-    def progress(msg: str) -> None:
-        seen.append(msg)
-        if message_part in msg:
-            for e in events:
-                e.set()
 
-    progress.seen = seen  # type: ignore[attr-defined]
-    return progress
+def fired(fault_dir: Path, point: str, round_: int) -> list[int]:
+    """Pids of the processes that fired ``point`` of round ``round_`` (at most one)."""
+    return [int(p.name.rsplit("-", 1)[1]) for p in Path(fault_dir).glob(f"{point}@{round_}.fired-*")]
+
+
+def _fire(point: str, round_: int) -> None:
+    d = os.environ.get(FAULTS_ENV)
+    if not d:
+        return
+    armed = Path(d) / f"{point}@{round_}"
+    claimed = armed.with_name(f"{armed.name}.fired-{os.getpid()}")
+    try:
+        os.rename(armed, claimed)  # atomic: exactly one process fires an armed fault
+    except FileNotFoundError:
+        return
+    what = claimed.read_text().strip()
+    os.kill(os.getpid() if what == "self" else int(what), signal.SIGKILL)
+
+
+def install_fault_points() -> None:
+    """Ray ``worker_process_setup_hook``: wrap the store methods behind the points listed above."""
+    from forgetful.store.redis_store import TrajectoryStore
+
+    add, training_set = TrajectoryStore.add, TrajectoryStore.training_set
+
+    def add_with_fault(self, trajs):
+        trajs = list(trajs)
+        if trajs:
+            _fire("collect", int(trajs[0].round))
+        return add(self, trajs)
+
+    def training_set_with_fault(self, round, deletion):  # noqa: A002 - the store's own name
+        out = training_set(self, round, deletion)
+        _fire("train", int(round))
+        return out
+
+    TrajectoryStore.add, TrajectoryStore.training_set = add_with_fault, training_set_with_fault
+
+
+def wait_for_exit(pid: int, timeout: float) -> bool:
+    """Block until process ``pid`` exits (True) or ``timeout`` seconds pass (False), without
+    reaping it (a pidfd: its parent still collects the exit status)."""
+    import select
+
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return True
+    try:
+        return bool(select.select([fd], [], [], timeout)[0])
+    finally:
+        os.close(fd)
 
 
 def store_snapshot(client, run_id: str) -> dict:

@@ -20,22 +20,14 @@ from pathlib import Path
 import psutil
 import pytest
 
-from faultkit import RUN_ID, ProcessKiller, arm_on, check_store_consistent, tiny, tiny_cli_args
+from faultkit import RUN_ID, arm, check_store_consistent, fired, tiny, tiny_cli_args, wait_for_exit
 from forgetful.errors import ForgetfulError
 from forgetful.estimator.table import WeightsTable
 from forgetful.estimator.weights import parse_manifest
 from forgetful.runtime.coordinator import Run
-from forgetful.store import EmbeddedRedis, TrajectoryStore, connect
+from forgetful.store import EmbeddedRedis, TrajectoryStore
 
 ray = pytest.importorskip("ray")
-
-
-@pytest.fixture(scope="module")
-def ray_cluster(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("ray")
-    ray.init(num_cpus=3, include_dashboard=False, _temp_dir=str(tmp), log_to_driver=False)
-    yield tmp
-    ray.shutdown()
 
 
 @pytest.fixture(scope="module")
@@ -81,21 +73,24 @@ def _versions_once(table: WeightsTable, rounds: int) -> None:
 
 
 @pytest.fixture()
-def server():
-    s = EmbeddedRedis(tcp=True, appendonly=True, appendfsync="always")
-    yield s
-    s.stop()
+def server(redis_factory):
+    return redis_factory(appendonly=True, appendfsync="always")
 
 
-def test_rollout_actor_killed_mid_collect(ray_cluster, baseline, server, tmp_path) -> None:
-    killer = ProcessKiller("ray::RolloutWorker.collect")
-    progress = arm_on("round 2/2: collect", killer.armed)
-    killer.start()
-    res = Run(tiny(redis=server.url), tmp_path, progress).execute()
-    killer.done.set()
-    killer.join(5)
-    assert killer.killed is not None, f"no collecting actor was caught (saw {killer.seen_titles})"
-    assert not psutil.pid_exists(killer.killed) or psutil.Process(killer.killed).status() == psutil.STATUS_ZOMBIE
+def _killed(fault_dir: Path, point: str, round_: int) -> int:
+    """The pid of the worker that fired ``point`` of ``round_``, checked dead."""
+    pids = fired(fault_dir, point, round_)
+    assert len(pids) == 1, f"{point} of round {round_} fired {len(pids)} times"
+    assert not psutil.pid_exists(pids[0]) or psutil.Process(pids[0]).status() == psutil.STATUS_ZOMBIE
+    return pids[0]
+
+
+def test_rollout_actor_killed_mid_collect(ray_cluster, fault_dir, baseline, server, tmp_path) -> None:
+    """A rollout worker SIGKILLs itself inside its round-2 collect call (its share stepped, nothing
+    written): Ray restarts it, the call is retried, and the run ends as the uninterrupted one."""
+    arm(fault_dir, "collect", 2)
+    Run(tiny(redis=server.url), tmp_path).execute()
+    _killed(fault_dir, "collect", 2)
     on_disk = json.loads((tmp_path / "result.json").read_text())
     r2 = on_disk["rounds"][1]
     assert r2["collected_steps"] == 2000
@@ -107,14 +102,12 @@ def test_rollout_actor_killed_mid_collect(ray_cluster, baseline, server, tmp_pat
     client.close()
 
 
-def test_learner_killed_mid_training(ray_cluster, baseline, server, tmp_path) -> None:
-    killer = ProcessKiller("ray::Learner.train")
-    progress = arm_on("round 2/2: train", killer.armed)
-    killer.start()
-    res = Run(tiny(redis=server.url), tmp_path, progress).execute()
-    killer.done.set()
-    killer.join(5)
-    assert killer.killed is not None, f"the learner was not caught training (saw {killer.seen_titles})"
+def test_learner_killed_mid_training(ray_cluster, fault_dir, baseline, server, tmp_path) -> None:
+    """The learner SIGKILLs itself inside its round-2 train call, after reading its training set
+    and before training or publishing anything."""
+    arm(fault_dir, "train", 2)
+    res = Run(tiny(redis=server.url), tmp_path).execute()
+    _killed(fault_dir, "train", 2)
     r2 = res["rounds"][1]
     assert r2["faults"]["restarted_actors"] + r2["faults"]["replaced_actors"] >= 1, r2["faults"]
     client = server.client()
@@ -127,28 +120,37 @@ def test_learner_killed_mid_training(ray_cluster, baseline, server, tmp_path) ->
     client.close()
 
 
-def test_redis_killed_and_restarted_mid_collect(ray_cluster, baseline, server, tmp_path, caplog) -> None:
-    """SIGKILL redis-server while the actors collect round 2, restart it 3 s later on the same
-    port and directory (AOF, appendfsync always): the run rides it out and loses nothing."""
-    armed = threading.Event()
+OUTAGE_S = 3.0
+
+
+def test_redis_killed_and_restarted_mid_collect(ray_cluster, fault_dir, baseline, server, tmp_path, caplog) -> None:
+    """The first rollout worker to write round 2 SIGKILLs redis-server right before its write;
+    the server is restarted OUTAGE_S later on the same port and directory (AOF, appendfsync
+    always): the run rides it out and loses nothing."""
+    arm(fault_dir, "collect", 2, target=server.pid)
     events: list[str] = []
+    over = threading.Event()
 
     def outage() -> None:
-        if not armed.wait(180):
+        # Woken by the worker's SIGKILL (or, if the fault never fired, by the fixture's stop).
+        if not wait_for_exit(server.pid, 600) or over.is_set():
             return
-        time.sleep(0.05)
-        server.kill()
+        server.kill()  # collects the exit status; the server is already gone
         events.append("killed")
-        time.sleep(3.0)
+        time.sleep(OUTAGE_S)  # the outage itself
         server.restart()
         events.append("restarted")
 
     t = threading.Thread(target=outage, daemon=True)
     t.start()
     caplog.set_level("WARNING")
-    res = Run(tiny(redis=server.url), tmp_path, arm_on("round 2/2: collect", armed)).execute()
+    try:
+        res = Run(tiny(redis=server.url), tmp_path).execute()
+    finally:
+        over.set()
     t.join(30)
     assert events == ["killed", "restarted"]
+    assert len(fired(fault_dir, "collect", 2)) == 1
     client = server.client()
     store = TrajectoryStore(client, RUN_ID)
     check_store_consistent(store)
@@ -163,28 +165,28 @@ def test_redis_killed_and_restarted_mid_collect(ray_cluster, baseline, server, t
     client.close()
 
 
-def test_store_full_stops_cleanly_and_evicts_nothing(ray_cluster, tmp_path) -> None:
-    with EmbeddedRedis(tcp=True) as s:
-        c = s.client()
-        # Room for round 1 (about 10 trajectories of 5 KB plus the weights) but not for round 2.
-        used = int(c.info("memory")["used_memory"])
-        c.config_set("maxmemory", used + 400_000)
-        with pytest.raises(ForgetfulError) as ei:
-            Run(tiny(redis=s.url, samples_per_round=2000, rounds=6, actors=1, envs_per_actor=4), tmp_path).execute()
-        msg = str(ei.value)
-        assert "\n" not in msg and "maxmemory" in msg and "full" in msg, msg
-        assert c.info("stats")["evicted_keys"] == 0
-        store = TrajectoryStore(c, RUN_ID)
-        by_round = check_store_consistent(store)
-        state = json.loads((tmp_path / "state.json").read_text())
-        done = state["completed_rounds"]
-        assert done and len(done) < 6
-        # Every completed round's boundary is recorded, and the store agrees with the last one.
-        last = sorted(state["rounds"], key=lambda e: e["round"])[-1]
-        after = {k: v for k, v in last["store_by_origin_round"].items()}
-        assert sum(by_round.get(int(k), 0) for k in after) <= sum(after.values())
-        assert max(e.round for e in store.round_reports()) == done[-1]
-        c.close()
+def test_store_full_stops_cleanly_and_evicts_nothing(ray_cluster, redis_factory, tmp_path) -> None:
+    s = redis_factory()
+    c = s.client()
+    # Room for round 1 (about 10 trajectories of 5 KB plus the weights) but not for round 2.
+    used = int(c.info("memory")["used_memory"])
+    c.config_set("maxmemory", used + 400_000)
+    with pytest.raises(ForgetfulError) as ei:
+        Run(tiny(redis=s.url, samples_per_round=2000, rounds=6, actors=1, envs_per_actor=4), tmp_path).execute()
+    msg = str(ei.value)
+    assert "\n" not in msg and "maxmemory" in msg and "full" in msg, msg
+    assert c.info("stats")["evicted_keys"] == 0
+    store = TrajectoryStore(c, RUN_ID)
+    by_round = check_store_consistent(store)
+    state = json.loads((tmp_path / "state.json").read_text())
+    done = state["completed_rounds"]
+    assert done and len(done) < 6
+    # Every completed round's boundary is recorded, and the store agrees with the last one.
+    last = sorted(state["rounds"], key=lambda e: e["round"])[-1]
+    after = {k: v for k, v in last["store_by_origin_round"].items()}
+    assert sum(by_round.get(int(k), 0) for k in after) <= sum(after.values())
+    assert max(e.round for e in store.round_reports()) == done[-1]
+    c.close()
 
 
 def _tree(pid: int) -> list[psutil.Process]:

@@ -1,7 +1,9 @@
 """A tiny Brax universal-policy run end to end (Brax's own PPO trainer, the context wrappers).
 
 Slow on CPU (jit compilation of the MJX pipeline dominates: minutes, not seconds), so marked
-``brax``; deselect with ``-m "not brax"``.
+``brax``; deselect with ``-m "not brax"``. The suite trains once without the J* baselines; the full
+check (``brax_full``: the same training plus the default-context and random-policy baselines of
+``j_star.json``) is left out by default and run once by ``scripts/test.sh``, its budget printed.
 """
 
 from __future__ import annotations
@@ -22,21 +24,25 @@ pytestmark = pytest.mark.brax
 FORGETFUL = str(Path(sys.executable).with_name("forgetful"))
 TINY = {"num_envs": 4, "batch_size": 4, "num_minibatches": 1, "unroll_length": 5, "num_updates_per_batch": 1,
         "episode_length": 20, "num_evals": 1, "num_eval_envs": 4, "run_evals": False}
+STEPS = 200
+J_STAR = {"--eval-episodes": "1", "--eval-sets": "1", "--eval-set-size": "3", "--eval-max-steps": "10"}
 
 
-def test_tiny_brax_train_policy_end_to_end(tmp_path):
-    from forgetful.policy import UniversalPolicy
-
-    out = tmp_path / "brax-halfcheetah"
+def _train_policy(out: Path, baselines: bool) -> None:
     cmd = [FORGETFUL, "train-policy", "--env", "brax-halfcheetah", "--features", "mass_torso,friction",
-           "--steps", "200", "--seed", "1", "--out", str(out), "--hp", json.dumps(TINY), "--no-progress",
-           "--eval-episodes", "1", "--eval-sets", "1", "--eval-set-size", "3", "--eval-max-steps", "10",
-           "--train-contexts", "5"]
+           "--steps", str(STEPS), "--seed", "1", "--out", str(out), "--hp", json.dumps(TINY), "--no-progress",
+           *[x for kv in J_STAR.items() for x in kv], "--train-contexts", "5",
+           "--baselines" if baselines else "--no-baselines"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=1500,
                        env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert r.returncode == 0, r.stderr[-3000:]
+
+
+def _check_artifact(out: Path) -> None:
+    from forgetful.policy import UniversalPolicy
+
     m = json.loads((out / "manifest.json").read_text())
-    assert m["backend"] == "brax" and m["algorithm"] == "brax-ppo" and m["steps"] >= 200
+    assert m["backend"] == "brax" and m["algorithm"] == "brax-ppo" and m["steps"] >= STEPS
     assert m["network"]["policy_hidden_layer_sizes"] == [32, 32, 32, 32]
     assert m["observation"]["context_dim"] == 2
     from safetensors.numpy import load_file
@@ -53,6 +59,26 @@ def test_tiny_brax_train_policy_end_to_end(tmp_path):
     np.testing.assert_array_equal(b1, b2)
     js = pol.j_star()
     assert js.shape == (1, 3) and np.all(np.isfinite(js))
+
+
+def test_tiny_brax_train_policy_end_to_end(tmp_path):
+    out = tmp_path / "brax-halfcheetah"
+    _train_policy(out, baselines=False)
+    _check_artifact(out)
+    assert "j_default" not in json.loads((out / "j_star.json").read_text())
+
+
+@pytest.mark.brax_full
+def test_full_brax_train_policy_with_baselines(tmp_path, capsys):
+    with capsys.disabled():
+        print(f"\nfull Brax check budget: brax-halfcheetah, {STEPS} PPO steps, hyperparameters {json.dumps(TINY)}, "
+              f"J* {' '.join(f'{k} {v}' for k, v in J_STAR.items())}, with the baselines")
+    out = tmp_path / "brax-halfcheetah"
+    _train_policy(out, baselines=True)
+    _check_artifact(out)
+    data = json.loads((out / "j_star.json").read_text())
+    for k in ("j_default", "j_random"):
+        assert np.asarray(data[k]).shape == (1, 3) and np.all(np.isfinite(data[k])), k
 
 
 def test_context_wrapper_shows_and_resamples_the_context():

@@ -96,12 +96,10 @@ def tls_server(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def hostile_run(tls_server, tmp_path_factory):
+def hostile_run(tls_server, ray_cluster, tmp_path_factory):
     """A tiny run over rediss:// as the ACL user, with hostile values planted in round 1."""
-    ray = pytest.importorskip("ray")
     from forgetful.runtime.coordinator import Run
 
-    tmp = tmp_path_factory.mktemp("ray-sec")
     marker = tmp_path_factory.mktemp("marker") / "pwned"
     out = tmp_path_factory.mktemp("run")
     planted: dict[str, str] = {}
@@ -122,11 +120,7 @@ def hostile_run(tls_server, tmp_path_factory):
                 put_raw(store, tid, raw)
                 planted[tid] = raw[:8].hex()
 
-    ray.init(num_cpus=3, include_dashboard=False, _temp_dir=str(tmp), log_to_driver=False)
-    try:
-        res = Run(tiny(redis=tls_server["url"], run_id=RUN), out, progress).execute()
-    finally:
-        ray.shutdown()
+    res = Run(tiny(redis=tls_server["url"], run_id=RUN), out, progress).execute()
     yield {"res": res, "out": out, "marker": marker, "planted": planted, "store": store, "client": client}
     client.close()
 

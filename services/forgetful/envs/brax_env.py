@@ -71,6 +71,10 @@ class _BraxCore:
         self.base_sys = self.env.sys
         self.spec = spec
         inner = self.env
+        # Brax's own ``observation_size`` runs a whole reset eagerly, one primitive (and one XLA
+        # compilation) at a time: minutes of CPU for an MJX model. Its abstract evaluation gives
+        # the same size without computing anything.
+        self.observation_size = int(jax.eval_shape(self.env.reset, jax.random.PRNGKey(0)).obs.shape[-1])
 
         def reset(sys, rng):
             inner.unwrapped.sys = sys
@@ -89,6 +93,14 @@ class _BraxCore:
             self.sys_axes = axes
             self.reset = jax.jit(jax.vmap(reset, in_axes=(axes, 0)))
             self.step = jax.jit(jax.vmap(step, in_axes=(axes, 0, 0)))
+
+            def keep(mask, new, old):
+                """``new`` for the copies in ``mask``, ``old`` for the others (per-copy leaves)."""
+                return jax.tree.map(
+                    lambda a, b: jax.numpy.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+                    if a.ndim >= 1 and a.shape[0] == batch else a, new, old)
+
+            self.keep = jax.jit(keep)  # one compilation, not one per leaf shape
 
     def batched_system(self, ctxs: Sequence[Mapping[str, float]]) -> Any:
         jax = self.jax
@@ -113,7 +125,7 @@ class BraxGymEnv(gym.Env):
                  backend: str = DEFAULT_BACKEND, max_episode_steps: int = DEFAULT_EPISODE_LENGTH):
         self.spec_ = spec
         self._core = _BraxCore(spec, backend, batch=None)
-        n_obs, n_act = self._core.env.observation_size, self._core.env.action_size
+        n_obs, n_act = self._core.observation_size, self._core.env.action_size
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n_obs,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (n_act,), np.float32)
         self.max_episode_steps = max_episode_steps
@@ -163,7 +175,7 @@ class BraxVectorEnv(gym.vector.VectorEnv):
         self.spec_ = spec
         self.num_envs = len(contexts)
         self._core = _BraxCore(spec, backend, batch=self.num_envs)
-        n_obs, n_act = self._core.env.observation_size, self._core.env.action_size
+        n_obs, n_act = self._core.observation_size, self._core.env.action_size
         self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (n_obs,), np.float32)
         self.single_action_space = gym.spaces.Box(-1.0, 1.0, (n_act,), np.float32)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
@@ -194,11 +206,7 @@ class BraxVectorEnv(gym.vector.VectorEnv):
             self._state = fresh
             self._t[:] = 0
         else:
-            m = jax.numpy.asarray(mask)
-            self._state = jax.tree.map(
-                lambda new, old: jax.numpy.where(m.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
-                if hasattr(new, "ndim") and new.ndim >= 1 and new.shape[0] == self.num_envs else new,
-                fresh, self._state)
+            self._state = self._core.keep(jax.numpy.asarray(mask), fresh, self._state)
             self._t[mask] = 0
         return np.asarray(self._state.obs, dtype=np.float32), {}
 

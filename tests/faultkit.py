@@ -61,8 +61,10 @@ def tiny_cli_args(cfg: RunConfig) -> list[str]:
 # tests on the cluster run untouched.
 #
 # Points (the round is the one the call serves):
-#   ``collect``  RolloutWorker.collect, its first store write of the round (every environment step
-#                of its share taken, nothing written yet);
+#   ``collect``  RolloutWorker.collect, right before its first store write of the round (every
+#                environment step of its share taken, nothing written yet);
+#   ``written``  RolloutWorker.collect, right after that write (its trajectories are in the store,
+#                the call has not returned: a retried call writes the same ids again);
 #   ``train``    Learner.train, right after it read its training set (nothing trained or published).
 
 #: Environment variable (set in the cluster's runtime_env) naming the folder that holds armed faults.
@@ -106,7 +108,10 @@ def install_fault_points() -> None:
         trajs = list(trajs)
         if trajs:
             _fire("collect", int(trajs[0].round))
-        return add(self, trajs)
+        n = add(self, trajs)
+        if trajs:
+            _fire("written", int(trajs[0].round))
+        return n
 
     def training_set_with_fault(self, round, deletion):  # noqa: A002 - the store's own name
         out = training_set(self, round, deletion)

@@ -86,11 +86,12 @@ def _killed(fault_dir: Path, point: str, round_: int) -> int:
 
 
 def test_rollout_actor_killed_mid_collect(ray_cluster, fault_dir, baseline, server, tmp_path) -> None:
-    """A rollout worker SIGKILLs itself inside its round-2 collect call (its share stepped, nothing
-    written): Ray restarts it, the call is retried, and the run ends as the uninterrupted one."""
-    arm(fault_dir, "collect", 2)
+    """A rollout worker SIGKILLs itself inside its round-2 collect call, right after it wrote its
+    trajectories and before it reported them: Ray restarts it, the retried call writes the same ids
+    again, and the run ends as the uninterrupted one (no id twice, no step more)."""
+    arm(fault_dir, "written", 2)
     Run(tiny(redis=server.url), tmp_path).execute()
-    _killed(fault_dir, "collect", 2)
+    _killed(fault_dir, "written", 2)
     on_disk = json.loads((tmp_path / "result.json").read_text())
     r2 = on_disk["rounds"][1]
     assert r2["collected_steps"] == 2000

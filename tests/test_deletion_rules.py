@@ -83,14 +83,6 @@ def test_the_store_refuses_a_second_deletion_for_the_same_run(client) -> None:
     assert other.declared_deletion() == Deletion.random(0.8)
 
 
-@pytest.fixture(scope="module")
-def ray_cluster(tmp_path_factory):
-    ray = pytest.importorskip("ray")
-    ray.init(num_cpus=3, include_dashboard=False, _temp_dir=str(tmp_path_factory.mktemp("ray")), log_to_driver=False)
-    yield ray
-    ray.shutdown()
-
-
 def _cfg(**kw) -> RunConfig:
     base = dict(env="pendulum", features=("g",), estimator="mlp-narrow", rounds=3, samples_per_round=2000, seed=0,
                 actors=2, envs_per_actor=4, eval_contexts_per_set=3, train_steps=30, deployment_steps=400)

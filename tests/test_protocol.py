@@ -1,6 +1,6 @@
 """The fair protocol end to end: declared training amounts, the deployment loss, the normalised gap.
 
-Real local Ray cluster, real embedded Redis; tiny budgets (pendulum, 2 rounds x 2,000 steps).
+Real local Ray cluster (conftest.py), real embedded Redis; tiny budgets (pendulum, 2 rounds x 2,000 steps).
 """
 
 from __future__ import annotations
@@ -14,14 +14,6 @@ import torch
 
 from forgetful.runtime.config import RunConfig
 from forgetful.runtime.coordinator import Run
-
-
-@pytest.fixture(scope="module")
-def ray_cluster(tmp_path_factory):
-    ray = pytest.importorskip("ray")
-    ray.init(num_cpus=3, include_dashboard=False, _temp_dir=str(tmp_path_factory.mktemp("ray")), log_to_driver=False)
-    yield ray
-    ray.shutdown()
 
 
 def _cfg(**kw) -> RunConfig:

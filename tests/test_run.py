@@ -18,15 +18,6 @@ ROUND_KEYS = ["round", "collected_trajectories", "collected_steps", "store_traje
               "deleted_trajectories", "train_loss", "val_loss", "weights_version", "seconds"]
 
 
-@pytest.fixture(scope="module")
-def ray_cluster(tmp_path_factory):
-    ray = pytest.importorskip("ray")
-    tmp = tmp_path_factory.mktemp("ray")
-    ray.init(num_cpus=3, include_dashboard=False, _temp_dir=str(tmp), log_to_driver=False)
-    yield ray
-    ray.shutdown()
-
-
 def _tiny(**kw) -> RunConfig:
     base = dict(env="pendulum", features=("g",), estimator="mlp-narrow", deletion="random", alpha=0.8, rounds=2,
                 samples_per_round=2000, seed=0, actors=2, envs_per_actor=4, eval_contexts_per_set=4,

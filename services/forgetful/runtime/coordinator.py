@@ -288,6 +288,7 @@ class Run:
                 metrics.observe_phase("publish", float(tr.get("publish_seconds", 0.0)))
                 if "train_loss" in tr:
                     metrics.losses(tr["train_loss"], tr.get("val_loss"))
+                    metrics.corrupt_entries_tally("learner", int(tr.get("corrupt_skipped", 0)))
                     metrics.learner_throughput(tr.get("samples_per_second", 0.0))
                     metrics.store_composition({int(k): v for k, v in tr["store_by_origin_round"].items()})
                 metrics.weights_version(r)

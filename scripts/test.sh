@@ -21,6 +21,9 @@ if [ ${#missing[@]} -gt 0 ]; then
 fi
 # A private Ray temp dir: tests never touch /tmp/ray of the user.
 export RAY_TMPDIR=${RAY_TMPDIR:-$(mktemp -d /tmp/forgetful-ray-XXXX)}
+# Compiled JAX code (Brax's PPO step, the estimator's training loops) kept on disk: the second
+# pytest pass and the CLI processes the tests start reuse what the first compiled.
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$HOME/.cache/forgetful/jax}
 pytest=(.venv/bin/python -m pytest --durations=15)
 if [ $# -gt 0 ]; then
   exec "${pytest[@]}" "$@"

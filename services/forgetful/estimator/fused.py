@@ -158,14 +158,16 @@ def _import_jax():
 
 
 #: Environment variable (documented for users): where compiled training loops are kept between
-#: processes (default ``~/.cache/forgetful/jax``; ``off`` disables the cache).
+#: processes (default: JAX's own ``$JAX_COMPILATION_CACHE_DIR``, else ``~/.cache/forgetful/jax``;
+#: ``off`` disables the cache).
 CACHE_ENV = "FORGETFUL_JAX_CACHE"
 
 
 def _persistent_cache(jax) -> None:
     """Keep compiled loops on disk: every run's learner is a new process, and compiling a loop
     takes 3-5 s (an MLP) where a cached one loads in well under a second (docs/benchmarks.md)."""
-    where = os.environ.get(CACHE_ENV) or os.path.join(os.path.expanduser("~"), ".cache", "forgetful", "jax")
+    where = (os.environ.get(CACHE_ENV) or os.environ.get("JAX_COMPILATION_CACHE_DIR")
+             or os.path.join(os.path.expanduser("~"), ".cache", "forgetful", "jax"))
     if where == "off":
         return
     try:

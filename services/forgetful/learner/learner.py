@@ -86,9 +86,10 @@ class Learner:
             # Already trained and published (a retried call after a restart): report, do not redo.
             return {"round": round_, "weights_version": self.version, "skipped": True}
         by_round = self.store.count_by_round()
-        stored = self.store.read()
-        trajs = (self.store.training_set(round_, self.cfg.deletion) if self.cfg.deletion.name == "uniform"
-                 else stored)
+        trajs = self.store.training_set(round_, self.cfg.deletion)
+        # everything stored (for the losses by origin round): the training set itself, except
+        # under uniform, which trains on a sample
+        stored = self.store.read() if self.cfg.deletion.name == "uniform" else trajs
         live = {t.id for t in stored}
         self._cache = {k: v for k, v in self._cache.items() if k in live}
         recurrent = self.ident.spec.recurrent

@@ -58,8 +58,9 @@ app.command("estimators")(estimators_cmd)
 app.command("bench")(bench_cmd)
 from .theory.cli import app as _theory_app  # noqa: E402
 app.add_typer(_theory_app, name="theory")
-from .policy.cli import train_policy_cmd  # noqa: E402
+from .policy.cli import policy_app, train_policy_cmd  # noqa: E402
 app.command("train-policy")(train_policy_cmd)
+app.add_typer(policy_app, name="policy")
 
 
 def main() -> None:

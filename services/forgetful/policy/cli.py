@@ -11,10 +11,20 @@ from typing import Optional
 import typer
 
 
+# CLI parameter -> PolicyConfig field, for the flags a resumed run compares with its checkpoint.
+_FIELD = {"env": "env", "features": "features", "out": "out", "algo": "algo", "steps": "steps", "seed": "seed",
+          "train_contexts": "n_train_contexts", "eval_episodes": "eval_episodes", "eval_sets": "n_eval_sets",
+          "eval_set_size": "eval_set_size", "eval_max_steps": "eval_max_steps", "val_every": "val_every",
+          "val_contexts": "val_contexts", "hp": "overrides", "baselines": "baselines", "threads": "threads",
+          "progress": "progress", "overwrite": "overwrite", "checkpoint_every": "checkpoint_every"}
+
+
 def train_policy_cmd(
-    env: str = typer.Option(..., "--env", help="Environment (see `forgetful envs`)."),
-    features: str = typer.Option(..., "--features", help="Varied context features, comma separated, e.g. g,l."),
-    out: Path = typer.Option(..., "--out", help="Artifact folder to write."),
+    ctx: typer.Context,
+    env: Optional[str] = typer.Option(None, "--env", help="Environment (see `forgetful envs`); required unless --resume."),
+    features: Optional[str] = typer.Option(None, "--features",
+                                           help="Varied context features, comma separated, e.g. g,l; required unless --resume."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Artifact folder to write; required unless --resume."),
     algo: Optional[str] = typer.Option(
         None, "--algo", help="ppo, ddpg, td3, sac, dqn (gymnasium envs) or brax-ppo (Brax envs); "
                              "default: the environment's reference algorithm."),
@@ -26,10 +36,17 @@ def train_policy_cmd(
     eval_set_size: int = typer.Option(100, "--eval-set-size", help="Contexts per evaluation set."),
     eval_max_steps: Optional[int] = typer.Option(None, "--eval-max-steps",
                                                  help="Cut evaluation episodes after N steps (default: env limit)."),
-    checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every",
-                                                   help="Steps between validation checks (default steps/20)."),
-    checkpoint_contexts: int = typer.Option(8, "--checkpoint-contexts",
-                                            help="Validation contexts per check (best checkpoint kept)."),
+    val_every: Optional[int] = typer.Option(None, "--val-every",
+                                            help="Steps between validation checks, best weights kept (default "
+                                                 "steps/20). Was --checkpoint-every before resumable checkpoints."),
+    val_contexts: int = typer.Option(8, "--val-contexts", "--checkpoint-contexts",
+                                     help="Validation contexts per check (--checkpoint-contexts: the old name)."),
+    checkpoint_every: Optional[int] = typer.Option(
+        None, "--checkpoint-every", help="Steps between resumable checkpoints, written to OUT/checkpoint "
+                                         "(SB3 algorithms; the last one is kept)."),
+    resume: Optional[Path] = typer.Option(
+        None, "--resume", help="Continue the run that wrote this checkpoint folder to --steps (default: its "
+                               "own); other flags, when given, must equal the checkpoint's."),
     hp: Optional[str] = typer.Option(None, "--hp", help='Hyperparameter overrides as JSON, e.g. \'{"n_envs": 4}\'.'),
     baselines: bool = typer.Option(True, "--baselines/--no-baselines",
                                    help="Also record default-context and random returns."),
@@ -38,8 +55,10 @@ def train_policy_cmd(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing artifact in --out."),
 ) -> None:
     """Train a universal policy K(s, c) and write its artifact folder (weights, manifest, contexts, J*)."""
+    from click.core import ParameterSource
+
     from ..errors import ForgetfulError
-    from .train import PolicyConfig, train_policy
+    from .train import PolicyConfig, config_from_checkpoint, train_policy
 
     overrides = {}
     if hp:
@@ -49,13 +68,54 @@ def train_policy_cmd(
             raise ForgetfulError(f"--hp is not valid JSON ({e}): {hp!r}") from None
         if not isinstance(overrides, dict):
             raise ForgetfulError(f"--hp must be a JSON object, got {hp!r}")
-    cfg = PolicyConfig(env=env, features=features, out=out, algo=algo, steps=steps, seed=seed,
-                       n_train_contexts=train_contexts, eval_episodes=eval_episodes,
-                       n_eval_sets=eval_sets, eval_set_size=eval_set_size, eval_max_steps=eval_max_steps,
-                       checkpoint_every=checkpoint_every,
-                       checkpoint_contexts=checkpoint_contexts, baselines=baselines, threads=threads,
-                       progress=progress, overwrite=overwrite, overrides=overrides,
-                       command=shlex.join(["forgetful"] + sys.argv[1:]))
+    values = dict(env=env, features=features, out=out, algo=algo, steps=steps, seed=seed,
+                  train_contexts=train_contexts, eval_episodes=eval_episodes, eval_sets=eval_sets,
+                  eval_set_size=eval_set_size, eval_max_steps=eval_max_steps, val_every=val_every,
+                  val_contexts=val_contexts, hp=overrides, baselines=baselines, threads=threads,
+                  progress=progress, overwrite=overwrite, checkpoint_every=checkpoint_every)
+    command = shlex.join(["forgetful"] + sys.argv[1:])
+    if resume is not None:
+        given = {_FIELD[k]: v for k, v in values.items()
+                 if ctx.get_parameter_source(k) == ParameterSource.COMMANDLINE}
+        if "features" in given:
+            given["features"] = tuple(f.strip() for f in given["features"].split(","))
+        cfg = config_from_checkpoint(resume, **given, command=command)
+    else:
+        for flag, v in (("--env", env), ("--features", features), ("--out", out)):
+            if v is None:
+                raise ForgetfulError(f"{flag} is required (unless --resume continues a checkpoint)")
+        cfg = PolicyConfig(**{_FIELD[k]: v for k, v in values.items()}, command=command)
     d = train_policy(cfg)
     summary = json.loads((d / "j_star.json").read_text()).get("summary", {})
     typer.echo(json.dumps({"out": str(d), **summary}))
+
+
+def policy_check_cmd(
+    folder: Path = typer.Argument(..., help="A policy artifact folder."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of lines."),
+    min_share_beats_default: Optional[float] = typer.Option(
+        None, "--min-share-beats-default", help="Least share of contexts where J* beats the default context."),
+    min_j_star_mean: Optional[float] = typer.Option(None, "--min-j-star-mean", help="Least mean J*."),
+    min_abs_j_star: Optional[float] = typer.Option(None, "--min-abs-j-star", help="Least |J*| of any context."),
+    min_gain: Optional[float] = typer.Option(None, "--min-gain", help="Least mean_gain_over_default."),
+) -> None:
+    """Print an artifact's value of information (recomputed from j_star.json when not stored);
+    exit 1 with one line when it misses a threshold given by a flag."""
+    from .value import artifact_value, failures
+
+    voi, recomputed = artifact_value(folder)
+    if as_json:
+        typer.echo(json.dumps({"folder": str(folder), "recomputed": recomputed, "value_of_information": voi}))
+    else:
+        for k, v in voi.items():
+            typer.echo(f"{k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}")
+        if recomputed:
+            typer.echo("(recomputed from j_star.json: the stored summary has no value_of_information)")
+    bad = failures(voi, min_share_beats_default, min_j_star_mean, min_abs_j_star, min_gain)
+    if bad:
+        typer.echo(f"{folder} fails the acceptance: {'; '.join(bad)}", err=True)
+        raise typer.Exit(1)
+
+
+policy_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Inspect universal-policy artifacts.")
+policy_app.command("check")(policy_check_cmd)

@@ -1,10 +1,12 @@
 """Training a universal policy and writing its artifact folder.
 
 ``train_policy`` trains on the context-augmented observation (a new training context every
-episode), keeps the best checkpoint by periodic deterministic evaluation on a few *validation*
+episode), keeps the best weights by periodic deterministic evaluation on a few *validation*
 contexts (drawn from the training distribution with a seed of their own, never the evaluation
 sets), then writes the folder and computes J*(c) for every evaluation context (plus the
-default-context and random baselines, for the record).
+default-context and random baselines, and the value of information they give). With
+``checkpoint_every`` it also writes a resumable checkpoint (:mod:`forgetful.policy.checkpoint`)
+that ``resume`` continues.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import numpy as np
 from ..envs import (ContextSet, get_spec, make, sample_eval_sets, sample_train, save_contexts)
 from ..errors import ForgetfulError
 from . import algos
+from .checkpoint import CheckpointError, read_checkpoint_meta
 from .universal import MANIFEST_FORMAT, SB3Net, UniversalPolicy
 
 VALIDATION_SEED_OFFSET = 10_000
@@ -42,9 +45,10 @@ class PolicyConfig:
         steps: environment steps; ``None`` is the rl-zoo budget times ``2F + 1`` (the paper's).
         seed: seeds the training contexts, the networks, the env copies and the context draws.
         n_train_contexts: how many training contexts are sampled (300 as in the reference).
-        checkpoint_every: steps between validation evaluations; ``None`` means about 20 per run.
-        checkpoint_contexts: validation contexts per evaluation.
-        checkpoint_episodes: episodes per validation context.
+        val_every: steps between validation evaluations (best weights kept); ``None`` means about 20
+            per run. (Called ``checkpoint_every`` before resumable checkpoints existed.)
+        val_contexts: validation contexts per evaluation.
+        val_episodes: episodes per validation context.
         eval_episodes: episodes per evaluation context for J* (10 as in the reference).
         eval_seed: reset-seed base for J* (see ``forgetful.evaluate.episode_seed``).
         n_eval_sets: evaluation sets (5 as in the reference; seeds 100, 101, ...).
@@ -58,6 +62,10 @@ class PolicyConfig:
         overrides: hyperparameters replacing the defaults (each key must be one the algorithm has;
             an unknown key is an error, never ignored).
         command: the command line recorded in the manifest (the CLI fills it in).
+        checkpoint_every: steps between resumable checkpoints written to ``out/checkpoint``
+            (``None``: none; SB3 algorithms only). The last one is kept after the run.
+        resume: a checkpoint folder to continue from; every setting except those in
+            :data:`RESUME_MAY_CHANGE` must equal the checkpoint's.
     """
 
     env: str
@@ -67,9 +75,9 @@ class PolicyConfig:
     steps: int | None = None
     seed: int = 0
     n_train_contexts: int = 300
-    checkpoint_every: int | None = None
-    checkpoint_contexts: int = 8
-    checkpoint_episodes: int = 1
+    val_every: int | None = None
+    val_contexts: int = 8
+    val_episodes: int = 1
     eval_episodes: int = 10
     eval_seed: int = 0
     n_eval_sets: int = 5
@@ -81,6 +89,13 @@ class PolicyConfig:
     overwrite: bool = False
     overrides: dict[str, Any] = field(default_factory=dict)
     command: str | None = None
+    checkpoint_every: int | None = None
+    resume: Path | None = None
+
+
+# What a resumed run may set differently from the run that wrote the checkpoint.
+RESUME_MAY_CHANGE = ("steps", "out", "threads", "progress", "overwrite", "command", "checkpoint_every", "resume")
+CHECKPOINT_DIR = "checkpoint"
 
 
 def package_versions() -> dict[str, str]:
@@ -109,7 +124,48 @@ def _resolve(cfg: PolicyConfig) -> tuple[str, tuple[str, ...], str, int]:
         raise ForgetfulError(f"--steps must be positive, got {steps}")
     if cfg.seed < 0:
         raise ForgetfulError(f"--seed must be non-negative, got {cfg.seed}")
+    for name, v in (("--checkpoint-every", cfg.checkpoint_every), ("--val-every", cfg.val_every)):
+        if v is not None and v <= 0:
+            raise ForgetfulError(f"{name} must be a positive number of steps, got {v}")
+    if cfg.checkpoint_every is not None and algo in algos.BRAX_ALGOS:
+        raise ForgetfulError(f"--checkpoint-every {cfg.checkpoint_every}: resumable checkpoints exist for the "
+                             f"SB3 algorithms ({', '.join(algos.SB3_ALGOS)}), not {algo!r}")
     return spec.name, feats, algo, int(steps)
+
+
+def config_from_checkpoint(folder: str | Path, **changes: Any) -> PolicyConfig:
+    """The configuration of the run that wrote checkpoint ``folder``, with ``changes`` applied
+    (any field; :func:`train_policy` refuses changes outside :data:`RESUME_MAY_CHANGE`)."""
+    meta = read_checkpoint_meta(folder)
+    base = dict(meta["config"])
+    base["out"] = Path(base["out"])
+    base["features"] = tuple(base["features"])
+    if "steps" not in changes:
+        base["steps"] = meta["steps_requested"]
+    return PolicyConfig(**{**base, **changes, "resume": Path(folder)})
+
+
+def _check_resume(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, steps: int) -> dict[str, Any]:
+    meta = read_checkpoint_meta(cfg.resume)
+    ck = meta["config"]
+    if ck["env"] != env:
+        raise CheckpointError(f"--resume {cfg.resume} is a checkpoint of environment {ck['env']!r}, not {env!r}")
+    if tuple(ck["features"]) != feats:
+        raise CheckpointError(f"--resume {cfg.resume} is a checkpoint with features {','.join(ck['features'])!r}, "
+                              f"not {','.join(feats)!r}")
+    if meta["algorithm"] != algo:
+        raise CheckpointError(f"--resume {cfg.resume} is a checkpoint of algorithm {meta['algorithm']!r}, not {algo!r}")
+    mine = _cfg_dict(cfg)
+    for k, v in mine.items():
+        if k in RESUME_MAY_CHANGE or k in ("env", "features", "algo"):
+            continue
+        if json.loads(json.dumps(v)) != ck.get(k):
+            raise CheckpointError(f"--resume {cfg.resume}: {k} is {ck.get(k)!r} in the checkpoint, got {v!r} "
+                                  f"(only {', '.join(RESUME_MAY_CHANGE[:5])} and checkpoint_every may change)")
+    if steps < meta["num_timesteps"]:
+        raise CheckpointError(f"--steps {steps} is below the {meta['num_timesteps']} steps the checkpoint "
+                              f"{cfg.resume} has already trained")
+    return meta
 
 
 def _prepare_out(cfg: PolicyConfig) -> Path:
@@ -123,6 +179,7 @@ def _prepare_out(cfg: PolicyConfig) -> Path:
 def train_policy(cfg: PolicyConfig) -> Path:
     """Train, write the artifact folder ``cfg.out``, compute J*; returns the folder."""
     env, feats, algo, steps = _resolve(cfg)
+    resume = _check_resume(cfg, env, feats, algo, steps) if cfg.resume is not None else None
     out = _prepare_out(cfg)
     train_set = sample_train(env, feats, cfg.n_train_contexts, cfg.seed)
     if algo in algos.BRAX_ALGOS:
@@ -130,7 +187,7 @@ def train_policy(cfg: PolicyConfig) -> Path:
 
         manifest = train_brax(cfg, env, feats, algo, steps, train_set, out)
     else:
-        manifest = _train_sb3(cfg, env, feats, algo, steps, train_set, out)
+        manifest = _train_sb3(cfg, env, feats, algo, steps, train_set, out, resume)
     save_contexts(out / "train_contexts.json", train_set)
     save_contexts(out / "eval_contexts.json", sample_eval_sets(env, feats, cfg.n_eval_sets, cfg.eval_set_size))
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
@@ -163,6 +220,11 @@ def compute_j_star(folder: str | Path, episodes: int = 10, seed: int = 0, baseli
                                          max_steps).tolist()
         data["baseline_seconds"] = round(time.perf_counter() - t1, 2)
     data["summary"] = {k: float(np.mean(data[k])) for k in ("j_star", "j_default", "j_random") if k in data}
+    if baselines:
+        from .value import value_of_information
+
+        data["summary"]["value_of_information"] = value_of_information(data["j_star"], data["j_default"],
+                                                                       data["j_random"])
     Path(folder, "j_star.json").write_text(json.dumps(data))
     return data
 
@@ -222,11 +284,14 @@ def _base_manifest(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: st
 def _cfg_dict(cfg: PolicyConfig) -> dict[str, Any]:
     d = asdict(cfg)
     d["out"] = str(d["out"])
+    d["resume"] = None if d["resume"] is None else str(d["resume"])
+    if not isinstance(d["features"], str):
+        d["features"] = list(d["features"])
     d.pop("command")
     return d
 
 
-class _Checkpointer:
+class _Validator:
     """Evaluates the live policy on validation contexts and keeps the best inference weights."""
 
     def __init__(self, env: str, feats: tuple[str, ...], algo: str, val: ContextSet, episodes: int,
@@ -252,9 +317,22 @@ class _Checkpointer:
                                algos.inference_state(self.algo, policy.state_dict()).items()}
         return score
 
+    # -- checkpointing: plain data + tensors -------------------------------------------------------
+    def state(self) -> tuple[dict[str, Any], dict]:
+        tensors = {f"best/{k}": v for k, v in (self.best_state or {}).items()}
+        return {"best": None if self.best == -np.inf else self.best, "best_step": self.best_step,
+                "history": [list(h) for h in self.history]}, tensors
+
+    def load(self, data: dict[str, Any], tensors: dict) -> None:
+        self.best = -np.inf if data["best"] is None else float(data["best"])
+        self.best_step = int(data["best_step"])
+        self.history = [(int(s), float(v)) for s, v in data["history"]]
+        best = {k[len("best/"):]: v for k, v in tensors.items() if k.startswith("best/")}
+        self.best_state = best or None
+
 
 def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, steps: int,
-               train_set: ContextSet, out: Path) -> dict[str, Any]:
+               train_set: ContextSet, out: Path, resume: dict[str, Any] | None = None) -> dict[str, Any]:
     import torch
     from safetensors.torch import save_file
     from stable_baselines3.common.callbacks import BaseCallback
@@ -262,10 +340,13 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
     from stable_baselines3.common.noise import NormalActionNoise
     from stable_baselines3.common.vec_env import DummyVecEnv
 
+    from . import checkpoint as ck
     from .augment import ContextResamplingEnv
 
     torch.set_num_threads(max(1, int(cfg.threads)))
-    hp = _sb3_hparams(env, algo, steps, dict(cfg.overrides))
+    # A resumed run uses the hyperparameters as the first part resolved them (the caps below depend
+    # on the requested steps, which a resumed run may change).
+    hp = dict(resume["hyperparameters"]) if resume else _sb3_hparams(env, algo, steps, dict(cfg.overrides))
     recorded = json.loads(json.dumps(hp))
     n_envs = int(hp.pop("n_envs", 1))
     sigma = hp.pop("action_noise_sigma", None)
@@ -302,43 +383,88 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
         "weights": "inference part of the SB3 policy state_dict (prefixes "
                    + ", ".join(repr(p) for p in algos.INFERENCE_PREFIXES[algo]) + ")",
     })
-    val = sample_train(env, feats, cfg.checkpoint_contexts, cfg.seed + VALIDATION_SEED_OFFSET)
-    ckpt = _Checkpointer(env, feats, algo, val, cfg.checkpoint_episodes, manifest)
-    every = int(cfg.checkpoint_every or max(steps // 20, 1))
+    val = sample_train(env, feats, cfg.val_contexts, cfg.seed + VALIDATION_SEED_OFFSET)
+    validator = _Validator(env, feats, algo, val, cfg.val_episodes, manifest)
+    every = int(resume["val_every_used"]) if resume else int(cfg.val_every or max(steps // 20, 1))
+    ck_dir = Path(cfg.resume) if cfg.resume is not None else out / CHECKPOINT_DIR
+    ck_every = cfg.checkpoint_every
+    counters = {"last_val": 0, "last_checkpoint": 0}
+    parts: list[dict[str, Any]] = []
+    cut: list[int] = []
+    if resume:
+        tensors = ck.read_checkpoint_tensors(cfg.resume)
+        cut = ck.set_algorithm_state(model, resume["algorithm_state"], tensors)
+        validator.load(resume["validation"], tensors)
+        counters.update(resume["counters"])
+        parts = list(resume["parts"])
+        manifest["command"] = resume["command"]
+        manifest["resume_commands"] = list(resume["resume_commands"]) + [cfg.command or "python: resume"]
+        if ck_every is None:
+            ck_every = resume["config"].get("checkpoint_every")
+    start_step = int(model.num_timesteps)
+    t0 = time.perf_counter()
+
+    def part() -> dict[str, Any]:
+        return {"from_step": start_step, "to_step": int(model.num_timesteps),
+                "seconds": round(time.perf_counter() - t0, 1), "envs_restarted": cut}
+
+    def save_checkpoint() -> None:
+        counters["last_checkpoint"] = int(model.num_timesteps)
+        data, tensors = ck.algorithm_state(model)
+        vdata, vt = validator.state()
+        tensors.update(vt)
+        config = _cfg_dict(cfg)
+        config.update({"features": list(feats), "algo": algo, "checkpoint_every": ck_every, "resume": None})
+        meta = {"env": env, "features": list(feats), "algorithm": algo, "num_timesteps": int(model.num_timesteps),
+                "steps_requested": steps, "hyperparameters": recorded, "val_every_used": every,
+                "config": config, "counters": dict(counters), "validation": vdata,
+                "parts": parts + [part()], "algorithm_state": data, "versions": package_versions(),
+                "command": manifest["command"], "resume_commands": manifest.get("resume_commands", [])}
+        ck.write_checkpoint(ck_dir, meta, tensors)
 
     class _Cb(BaseCallback):
         def _on_training_start(self) -> None:
-            self.last = 0
             self.bar = _progress(steps, cfg.progress, f"{env} {algo}")
+            self.bar.update(self.model.num_timesteps)
 
         def _on_step(self) -> bool:
             self.bar.update(self.model.num_timesteps - self.bar.n)
-            if self.model.num_timesteps - self.last >= every:
-                self.last = self.model.num_timesteps
-                s = ckpt(self.model.policy, self.model.num_timesteps)
-                self.bar.set_postfix(val=f"{s:.1f}", best=f"{ckpt.best:.1f}")
+            if self.model.num_timesteps - counters["last_val"] >= every:
+                counters["last_val"] = self.model.num_timesteps
+                s = validator(self.model.policy, self.model.num_timesteps)
+                self.bar.set_postfix(val=f"{s:.1f}", best=f"{validator.best:.1f}")
             return True
+
+        def _on_rollout_start(self) -> None:
+            # Between a training update and the next collection nothing is half done: the state
+            # written here continues exactly (a rollout buffer, if any, is empty).
+            if ck_every and self.model.num_timesteps - counters["last_checkpoint"] >= ck_every:
+                save_checkpoint()
 
         def _on_training_end(self) -> None:
             self.bar.close()
 
-    t0 = time.perf_counter()
-    model.learn(total_timesteps=steps, callback=_Cb())
-    ckpt(model.policy, model.num_timesteps)  # the final weights compete too
-    seconds = time.perf_counter() - t0
+    model.learn(total_timesteps=steps - start_step, callback=_Cb(), reset_num_timesteps=resume is None)
+    if ck_every:
+        save_checkpoint()  # the finished training: the artifact can be rewritten from it
+    validator(model.policy, model.num_timesteps)  # the final weights compete too
+    parts.append(part())
     venv.close()
-    state = {k: v.contiguous() for k, v in ckpt.best_state.items()}
+    state = {k: v.contiguous() for k, v in validator.best_state.items()}
     save_file(state, str(out / "policy.safetensors"), metadata={"format": MANIFEST_FORMAT, "algorithm": algo})
     (out / "policy.safetensors").chmod(0o644)  # package data: readable by everyone, like the JSON files
     manifest.update({
-        "steps": int(model.num_timesteps), "steps_requested": steps, "train_seconds": round(seconds, 1),
-        "checkpoint": {"every": every, "contexts": cfg.checkpoint_contexts, "episodes": cfg.checkpoint_episodes,
-                       "validation_seed": cfg.seed + VALIDATION_SEED_OFFSET, "best_step": ckpt.best_step,
-                       "best_return": round(ckpt.best, 3), "history": ckpt.history},
+        "steps": int(model.num_timesteps), "steps_requested": steps,
+        "train_seconds": round(sum(p["seconds"] for p in parts), 1),
+        "checkpoint": {"every": every, "contexts": cfg.val_contexts, "episodes": cfg.val_episodes,
+                       "validation_seed": cfg.seed + VALIDATION_SEED_OFFSET, "best_step": validator.best_step,
+                       "best_return": round(validator.best, 3), "history": validator.history},
         "threads": cfg.threads,
     })
+    if ck_every or resume:
+        manifest["training_parts"] = parts
+        manifest["resumable_checkpoint"] = {"every": ck_every, "folder": str(ck_dir)}
     return manifest
-
 
 def _progress(total: int, enabled: bool, desc: str):
     from tqdm.auto import tqdm

@@ -37,7 +37,7 @@ def tiny_pendulum(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("pol") / "pendulum"
     cmd = [FORGETFUL, "train-policy", "--env", "pendulum", "--features", "g,l",
            "--steps", "400", "--seed", "3", "--out", str(out), "--hp", '{"learning_starts": 100}',
-           "--checkpoint-every", "200", *TINY_EVAL]
+           "--val-every", "200", *TINY_EVAL]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300,
                        env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert r.returncode == 0, r.stderr[-2000:]
@@ -152,7 +152,7 @@ def test_tiny_train_mujoco_sac(tmp_path):
     pytest.importorskip("mujoco")
     out = train_policy(PolicyConfig("halfcheetah", ("mass_torso", "friction"), tmp_path / "hc", steps=300,
                                     progress=False, eval_episodes=1, n_eval_sets=1, eval_set_size=2,
-                                    eval_max_steps=20, checkpoint_contexts=2, checkpoint_every=150))
+                                    eval_max_steps=20, val_contexts=2, val_every=150))
     pol = UniversalPolicy.load(out)
     assert pol.manifest["algorithm"] == "sac" and pol.manifest["hyperparameters"]["learning_starts"] == 150
     a = pol.act(np.zeros((3, pol.state_dim), np.float32), np.ones((3, 2), np.float32))

@@ -188,11 +188,13 @@ def algorithm_state(model) -> tuple[dict[str, Any], dict]:
         "counters": {k: getattr(model, k) for k in _COUNTERS if hasattr(model, k)},
         "rng": {"numpy": _np_global_state(), "python": _py_state(),
                 "action_space": model.action_space.np_random.bit_generator.state},
-        "last_episode_starts": np.asarray(model._last_episode_starts).astype(bool).tolist(),
+        "last_episode_starts": None if model._last_obs is None else
+        np.asarray(model._last_episode_starts).astype(bool).tolist(),
     }
     data["counters"] = {k: (v.item() if hasattr(v, "item") else v) for k, v in data["counters"].items()}
     tensors["rng/torch"] = torch.get_rng_state()
-    tensors["last_obs"] = torch.from_numpy(np.asarray(model._last_obs).copy())
+    if model._last_obs is not None:  # None only between a resume that restarts episodes and learn()
+        tensors["last_obs"] = torch.from_numpy(np.asarray(model._last_obs).copy())
     rb = getattr(model, "replay_buffer", None)
     if rb is not None:
         data["replay_buffer"] = {"pos": int(rb.pos), "full": bool(rb.full), "class": type(rb).__name__,

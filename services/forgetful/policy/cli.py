@@ -55,8 +55,6 @@ def train_policy_cmd(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing artifact in --out."),
 ) -> None:
     """Train a universal policy K(s, c) and write its artifact folder (weights, manifest, contexts, J*)."""
-    from click.core import ParameterSource
-
     from ..errors import ForgetfulError
     from .train import PolicyConfig, config_from_checkpoint, train_policy
 
@@ -76,7 +74,7 @@ def train_policy_cmd(
     command = shlex.join(["forgetful"] + sys.argv[1:])
     if resume is not None:
         given = {_FIELD[k]: v for k, v in values.items()
-                 if ctx.get_parameter_source(k) == ParameterSource.COMMANDLINE}
+                 if getattr(ctx.get_parameter_source(k), "name", None) == "COMMANDLINE"}
         if "features" in given:
             given["features"] = tuple(f.strip() for f in given["features"].split(","))
         cfg = config_from_checkpoint(resume, **given, command=command)

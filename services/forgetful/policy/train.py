@@ -178,6 +178,10 @@ def _prepare_out(cfg: PolicyConfig) -> Path:
 
 def train_policy(cfg: PolicyConfig) -> Path:
     """Train, write the artifact folder ``cfg.out``, compute J*; returns the folder."""
+    if cfg.resume is not None:  # the environment first: another env's features would be refused first
+        ck_env = read_checkpoint_meta(cfg.resume)["env"]
+        if get_spec(cfg.env).name != ck_env:
+            raise CheckpointError(f"--resume {cfg.resume} is a checkpoint of environment {ck_env!r}, not {cfg.env!r}")
     env, feats, algo, steps = _resolve(cfg)
     resume = _check_resume(cfg, env, feats, algo, steps) if cfg.resume is not None else None
     out = _prepare_out(cfg)

@@ -66,3 +66,105 @@ def test_shipped_policy_beats_default_context(env, feats, folder):
     true = true_returns(pol, sub, episodes=2, seed=11)
     dflt = default_baseline(pol, sub, episodes=2, seed=11)
     assert true.mean() > dflt.mean(), (true.mean(), dflt.mean())
+
+
+# -- value of information and acceptance (issue 15) ---------------------------------------------------
+
+def _own_value_of_information(data: dict) -> dict:
+    """Recomputed here, independently of forgetful.policy.value, context by context."""
+    js = [x for row in data["j_star"] for x in row]
+    jd = [x for row in data["j_default"] for x in row]
+    jr = [x for row in data["j_random"] for x in row]
+    beats = sum(1 for a, b in zip(js, jd) if a > b) / len(js)
+    gains = [(a - b) / (a - r) for a, b, r in zip(js, jd, jr) if a != r]
+    return {"share_j_star_beats_default": beats, "mean_gain_over_default": sum(gains) / len(gains),
+            "min_abs_j_star": min(abs(a) for a in js), "n_gain_undefined": len(js) - len(gains)}
+
+
+@pytest.mark.parametrize("env,feats,folder", _params(False))
+def test_stored_value_of_information_matches_its_tables(env, feats, folder):
+    import json
+
+    data = json.loads((folder / "j_star.json").read_text())
+    stored = data["summary"]["value_of_information"]
+    own = _own_value_of_information(data)
+    assert len(data["j_star"]) == 5 and all(len(r) == 100 for r in data["j_star"])
+    for k, v in own.items():
+        assert stored[k] == pytest.approx(v, rel=1e-12, abs=1e-12), k
+
+
+# The issue's acceptance per shipped policy, and the level each shipped artifact measurably reaches
+# today (docs/policies.md, "Value of information"). Thresholds the shipped artifact does not meet yet
+# are strict expected failures: they stay visible, and a retrained policy that meets them turns the
+# xfail into a failure that asks for this table to be updated.
+ACCEPTANCE = {  # folder: (issue thresholds, met now?, the level tested as a regression floor)
+    "lunarlander-GRAVITY_X+GRAVITY_Y": ({"min-share-beats-default": 0.85, "min-j-star-mean": 150, "min-abs-j-star": 10},
+                                        False, {"min-share-beats-default": 0.89, "min-j-star-mean": 45,
+                                                "min-abs-j-star": 0.19}),
+    "pendulum-g+l": ({"min-share-beats-default": 0.85}, False, {"min-share-beats-default": 0.75}),
+    "acrobot-LINK_MASS_1+LINK_LENGTH_1": ({"min-share-beats-default": 0.70}, False, {"min-share-beats-default": 0.35}),
+    "mountaincar-gravity+force": ({"min-share-beats-default": 0.70}, False, {"min-share-beats-default": 0.56}),
+    "pendulum-g": ({"min-share-beats-default": 0.70}, True, {"min-share-beats-default": 0.70}),
+}
+
+
+def _check(folder, thresholds: dict, *extra: str):
+    from typer.testing import CliRunner
+
+    from forgetful.cli import app
+
+    args = ["policy", "check", str(folder), *extra]
+    for k, v in thresholds.items():
+        args += [f"--{k}", str(v)]
+    return CliRunner().invoke(app, args)
+
+
+def _acceptance_params(issue: bool):
+    out = []
+    for _, _, folder in SHIPPED_NOW:
+        want, met, floor = ACCEPTANCE[folder.name]
+        marks = () if (met or not issue) else (
+            pytest.mark.xfail(strict=True, reason="acceptance of issue 15 not met yet (docs/policies.md)"),)
+        out.append(pytest.param(folder, want if issue else floor, id=folder.name, marks=marks))
+    return out
+
+
+def test_every_shipped_policy_has_an_acceptance_row():
+    assert {f.name for _, _, f in SHIPPED_NOW} == set(ACCEPTANCE)
+
+
+@pytest.mark.parametrize("folder,thresholds", _acceptance_params(issue=True))
+def test_policy_check_issue_acceptance(folder, thresholds):
+    r = _check(folder, thresholds)
+    assert r.exit_code == 0, r.output
+
+
+@pytest.mark.parametrize("folder,thresholds", _acceptance_params(issue=False))
+def test_policy_check_measured_level(folder, thresholds):
+    r = _check(folder, thresholds, "--json")
+    assert r.exit_code == 0, r.output
+    import json
+
+    out = json.loads(r.stdout)
+    assert out["recomputed"] is False and set(out["value_of_information"]) >= {
+        "share_j_star_beats_default", "mean_gain_over_default", "min_abs_j_star"}
+
+
+def test_policy_check_recomputes_when_missing_and_fails_in_one_line(tmp_path):
+    import json
+    import shutil
+
+    src = shipped_policy_dir("acrobot", ("LINK_MASS_1", "LINK_LENGTH_1"))
+    data = json.loads((src / "j_star.json").read_text())
+    stored = data["summary"].pop("value_of_information")
+    shutil.copytree(src, tmp_path / "a")
+    (tmp_path / "a" / "j_star.json").write_text(json.dumps(data))
+    r = _check(tmp_path / "a", {}, "--json")
+    assert r.exit_code == 0 and json.loads(r.stdout)["recomputed"] is True
+    assert json.loads(r.stdout)["value_of_information"] == stored
+    assert "value_of_information" not in json.loads((tmp_path / "a" / "j_star.json").read_text())["summary"]
+    r = _check(tmp_path / "a", {"min-share-beats-default": 0.7, "min-abs-j-star": 10})
+    assert r.exit_code == 1
+    assert r.stderr.strip().splitlines() == [
+        f"{tmp_path / 'a'} fails the acceptance: share_j_star_beats_default 0.352 < --min-share-beats-default 0.7"]
+    assert "share_j_star_beats_default: 0.352" in r.stdout

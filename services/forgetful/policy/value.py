@@ -7,7 +7,8 @@ random-policy returns, one number per evaluation set and context), never by new 
 - ``mean_gain_over_default``: the mean over contexts of (J* - J_default) / (J* - J_random), the part
   of what the true context gains over random actions that the default context gives away; contexts
   where J* equals J_random (0 / 0: the policy does no better than random there) are left out and
-  counted in ``n_gain_undefined``;
+  counted in ``n_gain_undefined``; where J* is barely above J_random (MountainCar's -200 floor) the
+  ratio explodes, so ``median_gain_over_default`` is given beside it;
 - ``min_abs_j_star``: min |J*(c)| (a robustness gap divides by |J*|; near 0 it explodes).
 """
 
@@ -34,8 +35,11 @@ def value_of_information(j_star: Any, j_default: Any, j_random: Any) -> dict[str
                              f"{jd.size}, {jr.size} contexts")
     den = js - jr
     ok = den != 0
-    gain = float(np.mean((js[ok] - jd[ok]) / den[ok])) if ok.any() else float("nan")
+    ratio = (js[ok] - jd[ok]) / den[ok]
+    gain = float(np.mean(ratio)) if ok.any() else float("nan")
+    median = float(np.median(ratio)) if ok.any() else float("nan")
     return {"share_j_star_beats_default": float(np.mean(js > jd)), "mean_gain_over_default": gain,
+            "median_gain_over_default": median,
             "min_abs_j_star": float(np.min(np.abs(js))), "j_star_mean": float(np.mean(js)),
             "n_contexts": int(js.size), "n_gain_undefined": int((~ok).sum())}
 

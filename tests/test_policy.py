@@ -184,3 +184,16 @@ def test_training_wrapper_resamples_and_shows_the_context():
     a = episode_contexts(1)
     assert len(set(a)) > 1  # a new draw per episode
     assert a == episode_contexts(1)  # seeded
+
+
+def test_loading_a_policy_imports_no_training_module():
+    code = ("import sys, numpy as np\n"
+            "from forgetful.policy import UniversalPolicy, shipped_policy_dir\n"
+            "p = UniversalPolicy.load(shipped_policy_dir('pendulum', 'g'))\n"
+            "p.act(np.zeros((1, 3), np.float32), np.ones((1, 1), np.float32))\n"
+            "bad = [m for m in ('forgetful.policy.train', 'forgetful.policy.brax_train', 'forgetful.policy.checkpoint',"
+            " 'forgetful.policy.progress') if m in sys.modules]\n"
+            "print(bad)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip() == "[]"

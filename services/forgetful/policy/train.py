@@ -12,11 +12,8 @@ that ``resume`` continues.
 from __future__ import annotations
 
 import json
-import platform
-import sys
 import time
-from dataclasses import asdict, dataclass, field
-from importlib import metadata
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +23,9 @@ from ..envs import (ContextSet, get_spec, make, sample_eval_sets, sample_train, 
 from ..errors import ForgetfulError
 from . import algos
 from .checkpoint import CheckpointError, read_checkpoint_meta
-from .universal import MANIFEST_FORMAT, SB3Net, UniversalPolicy
+from .artifact import MANIFEST_FORMAT, SB3Net, base_manifest, config_dict, package_versions
+from .progress import progress_bar
+from .universal import UniversalPolicy
 
 VALIDATION_SEED_OFFSET = 10_000
 
@@ -98,17 +97,6 @@ RESUME_MAY_CHANGE = ("steps", "out", "threads", "progress", "overwrite", "comman
 CHECKPOINT_DIR = "checkpoint"
 
 
-def package_versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for name in ("forgetful", "stable-baselines3", "torch", "gymnasium", "numpy", "safetensors",
-                 "box2d", "mujoco", "brax", "jax", "flax"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            pass
-    return out
-
-
 def _resolve(cfg: PolicyConfig) -> tuple[str, tuple[str, ...], str, int]:
     spec = get_spec(cfg.env)
     feats = spec.resolve_features(cfg.features)
@@ -155,7 +143,7 @@ def _check_resume(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str
                               f"not {','.join(feats)!r}")
     if meta["algorithm"] != algo:
         raise CheckpointError(f"--resume {cfg.resume} is a checkpoint of algorithm {meta['algorithm']!r}, not {algo!r}")
-    mine = _cfg_dict(cfg)
+    mine = config_dict(cfg)
     for k, v in mine.items():
         if k in RESUME_MAY_CHANGE or k in ("env", "features", "algo"):
             continue
@@ -271,30 +259,6 @@ _SB3_ACCEPTED = {
 }
 
 
-def _base_manifest(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, backend: str) -> dict[str, Any]:
-    spec = get_spec(env)
-    return {
-        "format": MANIFEST_FORMAT, "env": env, "env_id": spec.env_id, "features": list(feats),
-        "algorithm": algo, "backend": backend, "seed": cfg.seed,
-        "context": {"normalisation": "value / norm", "norms": {f: spec.feature(f).norm for f in feats},
-                    "defaults": {f: spec.feature(f).default for f in feats},
-                    "resampled": "uniformly from the training contexts at every episode reset"},
-        "n_train_contexts": cfg.n_train_contexts,
-        "versions": package_versions(),
-        "command": cfg.command or ("python: forgetful.policy.train_policy(" + repr(_cfg_dict(cfg)) + ")"),
-    }
-
-
-def _cfg_dict(cfg: PolicyConfig) -> dict[str, Any]:
-    d = asdict(cfg)
-    d["out"] = str(d["out"])
-    d["resume"] = None if d["resume"] is None else str(d["resume"])
-    if not isinstance(d["features"], str):
-        d["features"] = list(d["features"])
-    d.pop("command")
-    return d
-
-
 class _Validator:
     """Evaluates the live policy on validation contexts and keeps the best inference weights."""
 
@@ -373,7 +337,7 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
     model = _sb3_class(algo)("MlpPolicy", venv, policy_kwargs=algos.torch_policy_kwargs(pk), seed=cfg.seed,
                              device="cpu", verbose=0, **kwargs)
 
-    manifest = _base_manifest(cfg, env, feats, algo, "sb3")
+    manifest = base_manifest(cfg, env, feats, algo, "sb3")
     from .augment import augmented_space
 
     manifest.update({
@@ -417,7 +381,7 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
         data, tensors = ck.algorithm_state(model)
         vdata, vt = validator.state()
         tensors.update(vt)
-        config = _cfg_dict(cfg)
+        config = config_dict(cfg)
         config.update({"features": list(feats), "algo": algo, "checkpoint_every": ck_every, "resume": None})
         meta = {"env": env, "features": list(feats), "algorithm": algo, "num_timesteps": int(model.num_timesteps),
                 "steps_requested": steps, "hyperparameters": recorded, "val_every_used": every,
@@ -428,7 +392,7 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
 
     class _Cb(BaseCallback):
         def _on_training_start(self) -> None:
-            self.bar = _progress(steps, cfg.progress, f"{env} {algo}")
+            self.bar = progress_bar(steps, cfg.progress, f"{env} {algo}")
             self.bar.update(self.model.num_timesteps)
 
         def _on_step(self) -> bool:
@@ -469,10 +433,3 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
         manifest["training_parts"] = parts
         manifest["resumable_checkpoint"] = {"every": ck_every, "folder": str(ck_dir)}
     return manifest
-
-def _progress(total: int, enabled: bool, desc: str):
-    from tqdm.auto import tqdm
-
-    tty = sys.stderr.isatty()
-    return tqdm(total=total, desc=desc, disable=not enabled, unit="step", dynamic_ncols=True,
-                mininterval=0.5 if tty else 30.0)

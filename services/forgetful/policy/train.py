@@ -382,7 +382,8 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
         vdata, vt = validator.state()
         tensors.update(vt)
         config = config_dict(cfg)
-        config.update({"features": list(feats), "algo": algo, "checkpoint_every": ck_every, "resume": None})
+        config.update({"features": list(feats), "algo": algo, "checkpoint_every": ck_every, "resume": None,
+                       "out": str(Path(cfg.out).resolve())})  # a resume from another directory finds it
         meta = {"env": env, "features": list(feats), "algorithm": algo, "num_timesteps": int(model.num_timesteps),
                 "steps_requested": steps, "hyperparameters": recorded, "val_every_used": every,
                 "config": config, "counters": dict(counters), "validation": vdata,

@@ -64,6 +64,21 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+def machine() -> dict[str, Any]:
+    """The machine a training ran on: CPU model, core count, OS (no host name)."""
+    import os
+
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "os": platform.platform()}
+
+
 def base_manifest(cfg: Any, env: str, feats: tuple[str, ...], algo: str, backend: str) -> dict[str, Any]:
     """The manifest keys every backend writes (format, env, features, context scale, versions, command)."""
     spec = get_spec(env)
@@ -74,7 +89,7 @@ def base_manifest(cfg: Any, env: str, feats: tuple[str, ...], algo: str, backend
                     "defaults": {f: spec.feature(f).default for f in feats},
                     "resampled": "uniformly from the training contexts at every episode reset"},
         "n_train_contexts": cfg.n_train_contexts,
-        "versions": package_versions(),
+        "versions": package_versions(), "machine": machine(),
         "command": cfg.command or ("python: forgetful.policy.train_policy(" + repr(config_dict(cfg)) + ")"),
     }
 

@@ -70,6 +70,7 @@ def _stop_after_first_checkpoint(monkeypatch):
     ("mountaincar", ("gravity", "force"), "dqn",
      {"learning_starts": 50, "train_freq": 4, "gradient_steps": 2, "target_update_interval": 40,
       "batch_size": 16, "policy_kwargs": SMALL_NET}, 300, 100),
+    ("pendulum", ("g",), "sac", {"learning_starts": 50, "batch_size": 16, "policy_kwargs": SMALL_NET}, 200, 80),
 ])
 def test_stopped_and_resumed_equals_uninterrupted(tmp_path, monkeypatch, env, feats, algo, hp, steps, every):
     common = dict(algo=algo, steps=steps, seed=5, overrides=hp, val_every=every, checkpoint_every=every,

@@ -37,7 +37,7 @@ def tiny_pendulum(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("pol") / "pendulum"
     cmd = [FORGETFUL, "train-policy", "--env", "pendulum", "--features", "g,l",
            "--steps", "400", "--seed", "3", "--out", str(out), "--hp", '{"learning_starts": 100}',
-           "--checkpoint-every", "200", *TINY_EVAL]
+           "--val-every", "200", *TINY_EVAL]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300,
                        env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert r.returncode == 0, r.stderr[-2000:]
@@ -152,7 +152,7 @@ def test_tiny_train_mujoco_sac(tmp_path):
     pytest.importorskip("mujoco")
     out = train_policy(PolicyConfig("halfcheetah", ("mass_torso", "friction"), tmp_path / "hc", steps=300,
                                     progress=False, eval_episodes=1, n_eval_sets=1, eval_set_size=2,
-                                    eval_max_steps=20, checkpoint_contexts=2, checkpoint_every=150))
+                                    eval_max_steps=20, val_contexts=2, val_every=150))
     pol = UniversalPolicy.load(out)
     assert pol.manifest["algorithm"] == "sac" and pol.manifest["hyperparameters"]["learning_starts"] == 150
     a = pol.act(np.zeros((3, pol.state_dim), np.float32), np.ones((3, 2), np.float32))
@@ -184,3 +184,16 @@ def test_training_wrapper_resamples_and_shows_the_context():
     a = episode_contexts(1)
     assert len(set(a)) > 1  # a new draw per episode
     assert a == episode_contexts(1)  # seeded
+
+
+def test_loading_a_policy_imports_no_training_module():
+    code = ("import sys, numpy as np\n"
+            "from forgetful.policy import UniversalPolicy, shipped_policy_dir\n"
+            "p = UniversalPolicy.load(shipped_policy_dir('pendulum', 'g'))\n"
+            "p.act(np.zeros((1, 3), np.float32), np.ones((1, 1), np.float32))\n"
+            "bad = [m for m in ('forgetful.policy.train', 'forgetful.policy.brax_train', 'forgetful.policy.checkpoint',"
+            " 'forgetful.policy.progress') if m in sys.modules]\n"
+            "print(bad)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip() == "[]"

@@ -120,10 +120,13 @@ def make_wrappers():
             self.table = jnp.asarray(table, dtype=jnp.float32)
             self.norms = jnp.asarray(norms, dtype=jnp.float32)
             self.base_sys = env.unwrapped.sys
+            # Brax's own observation_size runs a whole reset eagerly, one primitive at a time
+            # (minutes on CPU); the shape alone needs only a trace
+            self._obs_size = int(jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]) + len(features)
 
         @property
         def observation_size(self):
-            return self.env.observation_size + len(self.features)
+            return self._obs_size
 
         def _call(self, ctx, fn, *args):
             # The system is read at trace time: set it for this call only, and never leave a
@@ -225,7 +228,9 @@ def train_brax(cfg, env: str, feats: tuple[str, ...], algo: str, steps: int, tra
     ContextObsEnv, ResamplingAutoReset = make_wrappers()
     norms = np.array([spec.feature(f).norm for f in feats])
     base = brax_envs.get_environment(spec.env_id, backend=DEFAULT_BACKEND)
-    state_dim = int(base.observation_size)
+    import jax
+
+    state_dim = int(jax.eval_shape(base.reset, jax.random.PRNGKey(0)).obs.shape[-1])  # not Brax's eager reset
     act_dim = int(base.action_size)
 
     def wrap_fn(e, episode_length, action_repeat, randomization_fn=None):

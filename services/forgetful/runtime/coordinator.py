@@ -165,6 +165,7 @@ class Run:
         from ..estimator.table import WeightsTable
         from ..learner.learner import Learner, LearnerConfig
         from ..rollout.worker import RolloutWorker, WorkerConfig, estimator_identity, split_budget
+
         cfg = self.cfg
         self.out.mkdir(parents=True, exist_ok=True)
         policy_dir = resolve_policy_dir(cfg)
@@ -489,7 +490,8 @@ class Run:
     def _previous_report(self, r: int) -> dict | None:
         for e in self.state.get("rounds", []):
             if e["round"] == r:
-                return {k: e[k] for k in ("train_loss", "val_loss", "epochs") if k in e}
+                return {k: e[k] for k in ("train_loss", "val_loss", "epochs", "gradient_steps", "alpha_chosen",
+                                          "alpha_losses", "loss_by_origin_round") if k in e}
         return None
 
 

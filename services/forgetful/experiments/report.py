@@ -811,15 +811,14 @@ def plot_val_loss(entries: list[Entry], path: Path) -> None:
     plt.close(fig)
 
 
-def plot_deployment_loss(entries: list[Entry], path: Path) -> None:
-    """Deployment loss (phi_i's MSE on fresh trajectories collected with phi_i in the loop, never
-    trained on) against round, one line per alpha of random deletion (mean over seeds), one panel
-    per (environment, protocol, estimator) whose files carry it."""
+def _alpha_lines(entries: list[Entry], path: Path, has, points, what: str, xlabel: str, ylabel: str) -> None:
+    """One panel per (environment, protocol, estimator) whose files ``has`` a round figure, one line
+    per alpha of random deletion: the mean over seeds of ``points(entry) -> [(x, value)]``."""
     plt = _plt()
-    sel, panels = _panels(entries, lambda r: _num(r.get("deployment_loss")) is not None)
+    sel, panels = _panels(entries, has)
     if not panels:
         fig, ax = plt.subplots(figsize=(5, 3))
-        _empty(ax, "no deployment_loss in these results\n(the runs predate it)")
+        _empty(ax, f"no {what} in these results\n(the runs predate it)")
         fig.savefig(path, dpi=110)
         plt.close(fig)
         return
@@ -833,20 +832,29 @@ def plot_deployment_loss(entries: list[Entry], path: Path) -> None:
         for a in sorted({e.alpha_key for e in mine}):
             per: dict[int, list[float]] = defaultdict(list)
             for e in (x for x in mine if x.alpha_key == a):
-                for r in e.rounds:
-                    v = _num(r.get("deployment_loss"))
-                    if v is not None:
-                        per[int(r["round"])].append(v)
+                for x, v in points(e):
+                    per[x].append(v)
             if per:
-                x = sorted(per)
-                ax.plot(x, [np.mean(per[k]) for k in x], marker="o", label=f"alpha {_alpha_s(a)}")
+                xs = sorted(per)
+                ax.plot(xs, [np.mean(per[k]) for k in xs], marker="o", label=f"alpha {_alpha_s(a)}")
         _integer_x(ax)
-        ax.set_yscale("log"), ax.set_xlabel("round i"), ax.set_ylabel("deployment MSE of phi_i")
+        ax.set_yscale("log"), ax.set_xlabel(xlabel), ax.set_ylabel(ylabel)
         ax.set_title(f"{cell[0].split(' ')[0]} · {est} · {cell[1]}", fontsize=9)
         ax.legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_deployment_loss(entries: list[Entry], path: Path) -> None:
+    """Deployment loss (phi_i's MSE on fresh trajectories collected with phi_i in the loop, never
+    trained on) against round, one line per alpha of random deletion (mean over seeds), one panel
+    per (environment, protocol, estimator) whose files carry it."""
+    def points(e: Entry):
+        return [(int(r["round"]), v) for r in e.rounds if (v := _num(r.get("deployment_loss"))) is not None]
+
+    _alpha_lines(entries, path, lambda r: _num(r.get("deployment_loss")) is not None, points, "deployment_loss",
+                 "round i", "deployment MSE of phi_i")
 
 
 def _panels(entries: list[Entry], has) -> tuple[list[Entry], list[tuple]]:
@@ -859,38 +867,13 @@ def plot_loss_by_origin(entries: list[Entry], path: Path) -> None:
     """The last round's estimator, scored on each origin round's surviving trajectories
     (``rounds[-1].loss_by_origin_round``), one line per alpha (mean over seeds): whether the
     estimator the run ends with fits old rounds' data differently from recent rounds'."""
-    plt = _plt()
-    sel, panels = _panels(entries, lambda r: bool(r.get("loss_by_origin_round")))
-    if not panels:
-        fig, ax = plt.subplots(figsize=(5, 3))
-        _empty(ax, "no loss_by_origin_round in these results\n(the runs predate it)")
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        return
-    ncol = min(4, len(panels))
-    fig, axes = plt.subplots(math.ceil(len(panels) / ncol), ncol, figsize=(4.0 * ncol, 3.2 * math.ceil(len(panels) / ncol)),
-                             squeeze=False)
-    for ax in axes.flat[len(panels):]:
-        ax.set_visible(False)
-    for ax, (cell, est) in zip(axes.flat, panels):
-        mine = [e for e in sel if e.cell == cell and e.estimator == est]
-        for a in sorted({e.alpha_key for e in mine}):
-            per: dict[int, list[float]] = defaultdict(list)
-            for e in (x for x in mine if x.alpha_key == a):
-                last = max(e.rounds, key=lambda r: r.get("round", 0))
-                for o, v in (last.get("loss_by_origin_round") or {}).items():
-                    if _num(v) is not None:
-                        per[int(o)].append(float(v))
-            if per:
-                x = sorted(per)
-                ax.plot(x, [np.mean(per[k]) for k in x], marker="o", label=f"alpha {_alpha_s(a)}")
-        _integer_x(ax)
-        ax.set_yscale("log"), ax.set_xlabel("origin round of the data"), ax.set_ylabel("MSE of the last estimator")
-        ax.set_title(f"{cell[0].split(' ')[0]} · {est} · {cell[1]}", fontsize=9)
-        ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    def points(e: Entry):
+        last = max(e.rounds, key=lambda r: r.get("round", 0))
+        return [(int(o), float(v)) for o, v in (last.get("loss_by_origin_round") or {}).items()
+                if _num(v) is not None]
+
+    _alpha_lines(entries, path, lambda r: bool(r.get("loss_by_origin_round")), points, "loss_by_origin_round",
+                 "origin round of the data", "MSE of the last estimator")
 
 
 # -- the report ---------------------------------------------------------------------------------

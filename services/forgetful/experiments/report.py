@@ -619,6 +619,7 @@ class StrategyDiff:
     data_ratio: float | None  # trained trajectories summed over rounds, strategy / random, mean over seeds
     matched: bool | None  # uniform only: sized to random's expected survivors
     last_ratio: float | None = None  # the same in the last round (the set the evaluated estimator saw last)
+    pairs: tuple[tuple[float, float], ...] = ()  # (random, strategy) per seed, the interval's data
 
 
 def _trained(e: Entry, last: bool = False) -> float | None:
@@ -638,27 +639,33 @@ def _ratio(a: list[Entry], b: list[Entry], seeds, last: bool) -> float | None:
     return float(np.mean(out)) if out else None
 
 
+STRATEGIES_VS_RANDOM = ("stale", "uniform", "age-weighted")  # paired with random at their own alpha
+ADAPTIVE_AGAINST = (0.8, 1.0)  # adaptive (its alpha is its set's largest) is paired with random at these
+
+
 def strategy_diffs(entries: list[Entry], metric: str = "gap") -> list[StrategyDiff]:
     out = []
     for cell in sorted({e.cell for e in entries}):
         here = [e for e in entries if e.cell == cell]
         for est in _order({e.estimator for e in here}, ESTIMATOR_ORDER):
-            for a in sorted({e.alpha for e in here if e.estimator == est and e.deletion in ("stale", "uniform")}):
-                rnd = [e for e in here if e.estimator == est and e.deletion == "random" and abs(e.alpha - a) < 1e-9]
-                r_by = _by_seed(rnd, metric)
-                for s in ("stale", "uniform"):
-                    es = [e for e in here if e.estimator == est and e.deletion == s and abs(e.alpha - a) < 1e-9]
-                    if not es:
-                        continue
-                    s_by = _by_seed(es, metric)
-                    seeds = sorted(set(r_by) & set(s_by))
-                    x, y = _pairs(r_by, s_by, seeds)
-                    both = sorted({e.seed for e in rnd} & {e.seed for e in es})
-                    out.append(StrategyDiff(cell, est, a, s, metric, float(np.mean(x)) if x else None,
-                                            float(np.mean(y)) if y else None, paired_interval(x, y),
-                                            _ratio(rnd, es, both, False),
-                                            all(e.matched_uniform for e in es) if s == "uniform" else None,
-                                            _ratio(rnd, es, both, True)))
+            mine = [e for e in here if e.estimator == est]
+            pairs = [(a, s, [e for e in mine if e.deletion == s and abs(e.alpha - a) < 1e-9])
+                     for a in sorted({e.alpha for e in mine if e.deletion in STRATEGIES_VS_RANDOM})
+                     for s in STRATEGIES_VS_RANDOM]
+            adaptive = [e for e in mine if e.deletion == "adaptive"]
+            pairs += [(a, "adaptive", adaptive) for a in ADAPTIVE_AGAINST if adaptive]
+            for a, s, es in pairs:
+                if not es:
+                    continue
+                rnd = [e for e in mine if e.as_random and abs(e.alpha_key - a) < 1e-9]
+                r_by, s_by = _by_seed(rnd, metric), _by_seed(es, metric)
+                x, y = _pairs(r_by, s_by, sorted(set(r_by) & set(s_by)))
+                both = sorted({e.seed for e in rnd} & {e.seed for e in es})
+                out.append(StrategyDiff(cell, est, a, s, metric, float(np.mean(x)) if x else None,
+                                        float(np.mean(y)) if y else None, paired_interval(x, y),
+                                        _ratio(rnd, es, both, False),
+                                        all(e.matched_uniform for e in es) if s == "uniform" else None,
+                                        _ratio(rnd, es, both, True), tuple(zip(x, y))))
     return out
 
 
@@ -905,6 +912,11 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
         f"training protocols: {', '.join(protos) or DASH}; seeds: {', '.join(map(str, seeds)) or DASH}. "
         "Cells: mean ± std over seeds of each run's figure (the mean over its evaluation sets); `—`: no runs. "
         + _norm_note(entries),
+    ]
+    from .paper import section
+
+    parts += section(entries, split, held_out(entries, split, "gap"), strategy_diffs(entries, "gap"))
+    parts += [
         "## Robustness gap per environment, estimator, deletion and alpha",
         main_table(entries),
         f"## Alpha tuning ({estimator}, random deletion; `none` counts as alpha 1)",
@@ -947,7 +959,9 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
                   "percentile bootstrap, verdict from the interval ('helps': the strategy's gap is lower "
                   "than random's over the whole interval). 'trained trajectories vs random': "
                   "trajectories the learner was handed in the last round (the set the evaluated estimator "
-                  "finished on) and summed over all rounds, against random's at the same seed, mean over seeds.")
+                  "finished on) and summed over all rounds, against random's at the same seed, mean over seeds. "
+                  "`adaptive` chooses its alpha per boundary; its alpha column is the random-deletion alpha "
+                  "it is paired with (0.8, the strategies' alpha, and 1, no deletion).")
     if unmatched:
         strat_head += (f" Uniform in {', '.join(unmatched)} is **unmatched**: those files predate the "
                        "matched uniform (it sampled a fraction alpha of everything collected, so it saw "

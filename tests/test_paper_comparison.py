@@ -1,0 +1,113 @@
+"""The report's "Beside the paper" part: the paper's numbers as transcribed, and each claim's
+verdict read from our interval, with cells whose policy barely uses the context kept apart."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from forgetful.experiments import paper
+from forgetful.experiments.report import build_report, held_out, load_results, seed_split, strategy_diffs
+from forgetful.runtime.config import policy_digest
+
+from test_report import _plant
+
+TEX = Path(__file__).resolve().parents[2] / "shared" / "paper" / "data-deletion-adaptive-rl.tex"
+
+
+@pytest.mark.skipif(not TEX.is_file(), reason=f"the paper's source is not at {TEX}")
+def test_transcribed_numbers_equal_the_papers_tables() -> None:
+    tex = TEX.read_text()
+    main = tex[tex.index(r"\label{tab:robustness_gap_comparison}") - 4000:tex.index(r"\label{tab:robustness_gap_comparison}")]
+    cells = {}
+    for line in main.splitlines():
+        nums = re.findall(r"([0-9.]+) \$\\pm\$ ([0-9.]+)", line)
+        name = line.split("&")[1].strip().replace("\\_", "_") if line.count("&") >= 4 else None
+        if name and len(nums) == 4:
+            cells[name] = [(float(m), float(s)) for m, s in nums]
+    names = {"(g,l)": ("Pendulum", "(g,l)"), "G_X,G_Y": ("LunarLander", "G_X,G_Y"),
+             "(LL1, LM1)": ("Acrobot", "(LL1, LM1)"), "(force, gravity)": ("Mt. Car", "(force, gravity)"),
+             "GRAVITY_Y": ("LunarLander", "GRAVITY_Y"), "LINK_MASS_1": ("Acrobot", "LINK_MASS_1")}
+    for tex_name, row in names.items():
+        assert [paper.PAPER_GAP[row][e] for e in ("mlp-wide", "mlp-narrow", "lstm", "gru")] == cells[tex_name], tex_name
+    alpha = tex[tex.index(r"\label{tab:tune data_retain_frac}") - 1200:tex.index(r"\label{tab:tune data_retain_frac}")]
+    for env, name in (("pendulum", "Pendulum"), ("lunarlander", "LunarLander"), ("acrobot", "Acrobot"),
+                      ("mountaincar", "Mt. Car")):
+        line = next(x for x in alpha.splitlines() if x.strip().startswith(name + " "))
+        vals = [float(v) for v in re.findall(r"([0-9]+\.[0-9]+)", line)]
+        assert vals == [paper.PAPER_ALPHA_LSTM[env][a] for a in (0.5, 0.8, 0.9, 1.0)], env
+    effect = tex[tex.index(r"\label{tab:effect of data deletion}") - 800:tex.index(r"\label{tab:effect of data deletion}")]
+    for est, name in (("mlp-wide", "mlp(wide)"), ("mlp-narrow", "mlp(narrow)"), ("lstm", "lstm"), ("gru", "gru")):
+        line = next(x for x in effect.splitlines() if f"UP({name})" in x)
+        assert tuple(float(v) for v in re.findall(r"([0-9]+\.[0-9]+)", line)) == paper.PAPER_DELETION[est], est
+
+
+def _artifact(root: Path, share: float) -> tuple[str, str]:
+    """A policy folder whose J* beats the default context on ``share`` of 100 contexts."""
+    d = root / f"policy-{share}"
+    d.mkdir(parents=True)
+    (d / "manifest.json").write_text(json.dumps({"format": "test", "share": share}))
+    js = np.full((1, 100), -100.0)
+    jd = np.where(np.arange(100) < share * 100, -150.0, -90.0)[None]
+    (d / "j_star.json").write_text(json.dumps({"j_star": js.tolist(), "j_default": jd.tolist(),
+                                               "j_random": np.full((1, 100), -1000.0).tolist()}))
+    return str(d), policy_digest(d)
+
+
+def _runs(root: Path, env, features, pol, estimator, gaps: dict) -> None:
+    for (deletion, a), per_seed in gaps.items():
+        for s, g in enumerate(per_seed):
+            _plant(root, env=env, features=features, estimator=estimator, deletion=deletion, alpha=a, seed=s,
+                   gap=g, protocol="fixed-steps", policy={"dir": pol[0], "digest": pol[1], "algo": "ddpg"})
+
+
+def test_claims_are_read_from_intervals_and_context_blind_cells_stay_apart(tmp_path) -> None:
+    uses = _artifact(tmp_path / "art", 0.9)
+    blind = _artifact(tmp_path / "art", 0.3)
+    res = tmp_path / "res"
+    helps = {("random", 1.0): [1.0, 1.0, 1.0, 1.0, 1.1], ("random", 0.5): [0.5, 0.6, 0.5, 0.4, 0.5]}
+    # lstm and mlp-wide: deletion lowers the gap on the policy that uses the context
+    _runs(res, "pendulum", ("g", "l"), uses, "lstm", {**helps, ("random", 0.8): [2.0] * 5,
+                                                      ("stale", 0.8): [2.5, 2.6, 2.4, 2.7, 2.5]})
+    _runs(res, "pendulum", ("g", "l"), uses, "mlp-wide", helps)
+    # gru: one scoring seed each way
+    _runs(res, "pendulum", ("g", "l"), uses, "gru", {("random", 1.0): [1.0] * 5,
+                                                     ("random", 0.5): [0.5, 0.5, 0.5, 1.5, 0.5]})
+    # on the context-blind policy deletion hurts the lstm badly: it must not enter the pooled claim
+    _runs(res, "acrobot", ("LINK_MASS_1", "LINK_LENGTH_1"), blind, "lstm",
+          {("random", 1.0): [1.0] * 5, ("random", 0.5): [9.0, 9.1, 9.0, 9.2, 9.3]})
+    es = load_results(res)
+    split = seed_split(es)
+    vois = paper.cell_value_of_information(es)
+    shares = sorted(v["share_j_star_beats_default"] for v in vois.values())
+    assert shares == [pytest.approx(0.3), pytest.approx(0.9)]
+    held = held_out(es, split, "gap")
+    ok = {c: paper.uses_context(v) for c, v in vois.items()}
+    claims = {c.text: c for c in paper.deletion_claims(held, lambda c: ok[c] is not False)}
+    lstm = claims["deletion (best alpha < 1) lowers the gap of lstm against alpha = 1"]
+    assert lstm.label == paper.REPRODUCED and lstm.interval.n == 2 and lstm.interval.high < 0
+    wide = claims["deletion (best alpha < 1) raises the gap of mlp-wide against alpha = 1"]
+    assert wide.label == paper.CONTRADICTED  # the paper: 0.62 vs 0.57, deletion hurt the wide MLP
+    gru = claims["deletion (best alpha < 1) lowers the gap of gru against alpha = 1"]
+    assert gru.label == paper.NOT_DETECTABLE and gru.interval.low < 0 < gru.interval.high
+    # the same claims with the blind cell pooled in would flip the lstm's verdict: the gate matters
+    pooled_all = {c.text: c for c in paper.deletion_claims(held, lambda c: True)}
+    assert pooled_all[lstm.text].label != paper.REPRODUCED
+    strat = {c.text: c for c in paper.strategy_claims(strategy_diffs(es, "gap"), lambda c: ok[c] is not False)}
+    stale = strat["stale deletion gives lstm a higher gap than random (alpha 0.8)"]
+    assert stale.label == paper.REPRODUCED and stale.interval.n == 5 and stale.interval.mean == pytest.approx(0.54)
+    # the report prints it: the blind cell last and marked, the claims with their verdicts
+    build_report(res)
+    md = (res / "tables.md").read_text()
+    rows = [x for x in md.splitlines() if x.startswith("| ") and "| fixed-steps | " in x
+            and ("J* beats default" not in x)]
+    gap_rows = rows[:4]
+    assert [r.split(" | ")[2] for r in gap_rows] == ["mlp-wide", "lstm", "gru", "lstm"]
+    assert gap_rows[-1].startswith("| acrobot") and "30% (barely uses it: shown apart)" in gap_rows[-1]
+    assert "| 1.24 ± 0.36 |" in gap_rows[1]  # the paper's pendulum (g,l) lstm cell beside ours
+    line = next(x for x in md.splitlines() if x.startswith(f"| {lstm.text} |"))
+    assert line.endswith("| reproduced |") and "0.43 vs 0.50 (-0.07)" in line

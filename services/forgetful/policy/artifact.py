@@ -21,6 +21,8 @@ import numpy as np
 from ..envs import get_spec
 from ..errors import ForgetfulError
 from . import algos
+from .normalize import PREFIX as NORM_PREFIX
+from .normalize import ObsNormalizer
 
 MANIFEST_FORMAT = "forgetful-policy/1"
 _REQUIRED = ("format", "env", "features", "algorithm", "backend", "policy_kwargs", "observation",
@@ -120,11 +122,15 @@ def load_net(manifest: dict[str, Any], wf: Path) -> Any:
 # -- SB3 networks ------------------------------------------------------------------------------------
 
 class SB3Net:
-    """Batched inference over an SB3 policy module (no SB3 algorithm object, no env needed)."""
+    """Batched inference over an SB3 policy module (no SB3 algorithm object, no env needed).
 
-    def __init__(self, algo: str, policy: Any, manifest: dict[str, Any]):
+    ``obs_norm``: the frozen observation statistics of a policy trained with ``normalize``, applied
+    to every observation before the network (``None``: the network sees the raw observation)."""
+
+    def __init__(self, algo: str, policy: Any, manifest: dict[str, Any], obs_norm: ObsNormalizer | None = None):
         self.algo = algo
         self.policy = policy.eval()
+        self.obs_norm = obs_norm
         hp = manifest.get("hyperparameters", {})
         self.eps = float(hp.get("exploration_final_eps", 0.05))
         self.noise = float(hp.get("action_noise_sigma", 0.1))
@@ -142,6 +148,8 @@ class SB3Net:
     def act(self, obs: np.ndarray, deterministic: bool, rng: np.random.Generator | None) -> np.ndarray:
         import torch
 
+        if self.obs_norm is not None:
+            obs = self.obs_norm(obs)
         x = torch.as_tensor(obs, dtype=torch.float32)
         if self._fast is not None and x.dim() == 2:
             out = self._fast(x)
@@ -242,8 +250,12 @@ def _sample_categorical(probs: np.ndarray, rng: np.random.Generator) -> np.ndarr
 
 
 def sb3_from_state(manifest: dict[str, Any], state: dict) -> SB3Net:
-    """Rebuild the SB3 policy described by ``manifest`` and load ``state`` (inference part) into it."""
+    """Rebuild the SB3 policy described by ``manifest`` and load ``state`` (inference part, and the
+    ``obs_norm/*`` statistics where the manifest has observation normalisation) into it."""
     algo = manifest["algorithm"]
+    state = dict(state)
+    norm_t = {k: state.pop(k) for k in [k for k in state if k.startswith(NORM_PREFIX)]}
+    obs_norm = _obs_normalizer(manifest, norm_t)
     obs_space = algos.space_from_json(manifest["observation"]["space"])
     act_space = algos.space_from_json(manifest["action_space"])
     policy = algos.build_policy(algo, obs_space, act_space, manifest["policy_kwargs"])
@@ -253,7 +265,24 @@ def sb3_from_state(manifest: dict[str, Any], state: dict) -> SB3Net:
     if unexpected or bad_missing:
         raise PolicyArtifactError(f"policy.safetensors does not match the network in the manifest: "
                                   f"missing {bad_missing[:5]}, unexpected {list(unexpected)[:5]}")
-    return SB3Net(algo, policy, manifest)
+    return SB3Net(algo, policy, manifest, obs_norm)
+
+
+def _obs_normalizer(manifest: dict[str, Any], tensors: dict) -> ObsNormalizer | None:
+    settings = manifest["observation"].get("normalisation")
+    if settings is None:
+        if tensors:
+            raise PolicyArtifactError(f"policy.safetensors holds {', '.join(sorted(tensors))} but the manifest "
+                                      f"has no observation normalisation")
+        return None
+    dim = (int(np.prod(manifest["observation"]["space"]["shape"])),)
+    want = {NORM_PREFIX + "mean": dim, NORM_PREFIX + "var": dim, NORM_PREFIX + "count": ()}
+    bad = [f"{k} {tuple(tensors[k].shape) if k in tensors else 'missing'}" for k, shape in want.items()
+           if k not in tensors or tuple(tensors[k].shape) != shape]
+    if bad:
+        raise PolicyArtifactError(f"policy.safetensors does not match the manifest's observation normalisation "
+                                  f"(expected shapes {want}): {', '.join(bad)}")
+    return ObsNormalizer.from_artifact(settings, tensors)
 
 
 def _is_training_only(algo: str, key: str) -> bool:

@@ -3,7 +3,8 @@
 A checkpoint folder holds ``checkpoint.json`` (plain data: the run's configuration, counters, RNG
 states, the env copies' episode states, the validation history) and ``state.safetensors`` (every
 tensor and array: the whole SB3 policy with critics and target networks, every optimiser's state,
-the replay buffer of off-policy algorithms, the torch RNG state, the last observations). Nothing is
+the replay buffer of off-policy algorithms, the torch RNG state, the last observations, SB3's
+``VecNormalize`` statistics when the run normalises). Nothing is
 pickled. Nested state dicts are split into a JSON skeleton whose tensors are replaced by
 ``{"__tensor__": name}`` references into the safetensors file.
 
@@ -34,7 +35,10 @@ _BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "do
 
 RESTORED = ("policy and target networks", "optimiser states", "replay buffer", "algorithm counters",
             "torch, numpy and python RNG states", "action-space RNG", "env copies' context draws",
-            "classic-control episodes in progress", "validation history and best weights")
+            "classic-control episodes in progress", "validation history and best weights",
+            "VecNormalize statistics, return accumulator and settings")
+# VecNormalize's settings, written down and set back (they are also rebuilt from the hyperparameters).
+_VEC_NORMALIZE_FLAGS = ("training", "norm_obs", "norm_reward", "clip_obs", "clip_reward", "gamma", "epsilon")
 
 
 class CheckpointError(ForgetfulError):
@@ -172,6 +176,40 @@ def _set_env_state(env, st: dict[str, Any]) -> bool:
     return True
 
 
+# -- VecNormalize -----------------------------------------------------------------------------------
+
+def _rms(rms) -> dict[str, Any] | None:
+    if rms is None:
+        return None
+    return {"mean": np.asarray(rms.mean, np.float64), "var": np.asarray(rms.var, np.float64),
+            "count": float(rms.count)}
+
+
+def _set_rms(rms, st: dict[str, Any]) -> None:
+    rms.mean, rms.var, rms.count = st["mean"], st["var"], st["count"]
+
+
+def _vec_normalize_state(vn) -> dict[str, Any]:
+    """Running statistics (observations, discounted returns), the per-copy return accumulator, the
+    last raw observations and the settings. ``old_reward`` is left out: every step sets it before
+    anything reads it."""
+    return {"flags": {k: getattr(vn, k) for k in _VEC_NORMALIZE_FLAGS},
+            "obs_rms": _rms(getattr(vn, "obs_rms", None) if vn.norm_obs else None), "ret_rms": _rms(vn.ret_rms),
+            "returns": np.asarray(vn.returns, np.float64),
+            "old_obs": None if getattr(vn, "old_obs", None) is None else np.asarray(vn.old_obs)}
+
+
+def _set_vec_normalize_state(vn, st: dict[str, Any]) -> None:
+    for k, v in st["flags"].items():
+        setattr(vn, k, v)
+    if st["obs_rms"] is not None:
+        _set_rms(vn.obs_rms, st["obs_rms"])
+    _set_rms(vn.ret_rms, st["ret_rms"])
+    vn.returns = st["returns"]
+    if st["old_obs"] is not None:
+        vn.old_obs = st["old_obs"]
+
+
 # -- the whole algorithm -----------------------------------------------------------------------------
 
 def algorithm_state(model) -> tuple[dict[str, Any], dict]:
@@ -195,13 +233,18 @@ def algorithm_state(model) -> tuple[dict[str, Any], dict]:
     tensors["rng/torch"] = torch.get_rng_state()
     if model._last_obs is not None:  # None only between a resume that restarts episodes and learn()
         tensors["last_obs"] = torch.from_numpy(np.asarray(model._last_obs).copy())
+    vn = model.get_vec_normalize_env()
+    if vn is not None:
+        data["vec_normalize"] = _split(_vec_normalize_state(vn), "vec_normalize", tensors)
+        if model._last_original_obs is not None:  # off-policy: the raw observations it stores next
+            tensors["last_original_obs"] = torch.from_numpy(np.asarray(model._last_original_obs).copy())
     rb = getattr(model, "replay_buffer", None)
     if rb is not None:
         data["replay_buffer"] = {"pos": int(rb.pos), "full": bool(rb.full), "class": type(rb).__name__,
                                  "arrays": [a for a in _BUFFER_ARRAYS if isinstance(getattr(rb, a, None), np.ndarray)]}
         for a in data["replay_buffer"]["arrays"]:
             tensors[f"replay/{a}"] = torch.from_numpy(np.ascontiguousarray(getattr(rb, a)))
-    envs = model.get_env().envs
+    envs = model.get_env().unwrapped.envs  # the DummyVecEnv, under VecNormalize where there is one
     data["envs"] = [_env_state(e) for e in envs]
     return data, tensors
 
@@ -235,7 +278,13 @@ def set_algorithm_state(model, data: dict[str, Any], tensors: dict) -> list[int]
                                       f"{dst.shape} in the rebuilt algorithm")
             dst[...] = src
         rb.pos, rb.full = data["replay_buffer"]["pos"], data["replay_buffer"]["full"]
-    venv = model.get_env()
+    vn = model.get_vec_normalize_env()
+    if ("vec_normalize" in data) != (vn is not None):
+        raise CheckpointError("the checkpoint and the rebuilt algorithm disagree on VecNormalize "
+                              f"(checkpoint: {'vec_normalize' in data}, rebuilt: {vn is not None})")
+    if vn is not None:
+        _set_vec_normalize_state(vn, _join(data["vec_normalize"], tensors))
+    venv = model.get_env().unwrapped
     venv._reset_seeds()  # construction stored first-reset seeds; the run is past its first reset
     cut = [i for i, (e, st) in enumerate(zip(venv.envs, data["envs"])) if not _set_env_state(e, st)]
     if cut:
@@ -243,6 +292,8 @@ def set_algorithm_state(model, data: dict[str, Any], tensors: dict) -> list[int]
     else:
         model._last_obs = tensors["last_obs"].numpy().copy()
         model._last_episode_starts = np.asarray(data["last_episode_starts"], dtype=bool)
+        if "last_original_obs" in tensors:
+            model._last_original_obs = tensors["last_original_obs"].numpy().copy()
     return cut
 
 

@@ -24,6 +24,7 @@ from ..errors import ForgetfulError
 from . import algos
 from .checkpoint import CheckpointError, read_checkpoint_meta
 from .artifact import MANIFEST_FORMAT, SB3Net, base_manifest, config_dict, package_versions
+from .normalize import ObsNormalizer, resolve_normalize
 from .progress import progress_bar
 from .universal import UniversalPolicy
 
@@ -236,6 +237,8 @@ def _sb3_hparams(env: str, algo: str, steps: int, overrides: dict[str, Any]) -> 
             raise ForgetfulError(f"hyperparameter override {k!r} is not a setting of {algo} "
                                  f"(known: {', '.join(sorted(set(hp) | set(_SB3_ACCEPTED.get(algo, ()))))})")
         hp[k] = v
+    if "normalize" in hp:  # recorded as used: every VecNormalize setting
+        hp["normalize"] = resolve_normalize(hp["normalize"], hp.get("gamma", 0.99))
     # A replay buffer or warm-up longer than the run is never used: cap both (recorded as used).
     if "buffer_size" in hp:
         hp["buffer_size"] = int(min(hp["buffer_size"], max(steps, 1)))
@@ -246,26 +249,28 @@ def _sb3_hparams(env: str, algo: str, steps: int, overrides: dict[str, Any]) -> 
 
 _SB3_ACCEPTED = {
     "ppo": ("learning_rate", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range",
-            "ent_coef", "vf_coef", "max_grad_norm", "n_envs", "policy_kwargs"),
+            "ent_coef", "vf_coef", "max_grad_norm", "n_envs", "policy_kwargs", "normalize"),
     "ddpg": ("learning_rate", "buffer_size", "learning_starts", "batch_size", "tau", "gamma", "train_freq",
-             "gradient_steps", "action_noise_sigma", "n_envs", "policy_kwargs"),
+             "gradient_steps", "action_noise_sigma", "n_envs", "policy_kwargs", "normalize"),
     "td3": ("learning_rate", "buffer_size", "learning_starts", "batch_size", "tau", "gamma", "train_freq",
-            "gradient_steps", "action_noise_sigma", "policy_delay", "n_envs", "policy_kwargs"),
+            "gradient_steps", "action_noise_sigma", "policy_delay", "n_envs", "policy_kwargs", "normalize"),
     "sac": ("learning_rate", "buffer_size", "learning_starts", "batch_size", "tau", "gamma", "train_freq",
-            "gradient_steps", "ent_coef", "n_envs", "policy_kwargs"),
+            "gradient_steps", "ent_coef", "n_envs", "policy_kwargs", "normalize"),
     "dqn": ("learning_rate", "buffer_size", "learning_starts", "batch_size", "tau", "gamma", "train_freq",
             "gradient_steps", "target_update_interval", "exploration_fraction", "exploration_final_eps",
-            "n_envs", "policy_kwargs"),
+            "n_envs", "policy_kwargs", "normalize"),
 }
 
 
 class _Validator:
-    """Evaluates the live policy on validation contexts and keeps the best inference weights."""
+    """Evaluates the live policy on validation contexts and keeps the best inference weights (with
+    the observation statistics of that moment, when the run normalises observations)."""
 
     def __init__(self, env: str, feats: tuple[str, ...], algo: str, val: ContextSet, episodes: int,
-                 manifest: dict[str, Any]):
+                 manifest: dict[str, Any], vec_normalize: Any = None):
         self.env, self.feats, self.algo, self.val, self.episodes = env, feats, algo, val, episodes
         self.manifest = manifest
+        self.vec_normalize = vec_normalize
         self.best = -np.inf
         self.best_state: dict | None = None
         self.best_step = 0
@@ -275,7 +280,8 @@ class _Validator:
         from ..evaluate.returns import true_returns
 
         was_training = policy.training
-        up = UniversalPolicy(self.manifest, SB3Net(self.algo, policy, self.manifest))
+        obs_norm = ObsNormalizer.of(self.vec_normalize)  # frozen at this step, as an artifact holds it
+        up = UniversalPolicy(self.manifest, SB3Net(self.algo, policy, self.manifest, obs_norm))
         score = float(np.mean(true_returns(up, self.val, self.episodes, seed=7)))
         policy.train(was_training)
         self.history.append((int(step), round(score, 3)))
@@ -283,6 +289,8 @@ class _Validator:
             self.best, self.best_step = score, int(step)
             self.best_state = {k: v.detach().clone() for k, v in
                                algos.inference_state(self.algo, policy.state_dict()).items()}
+            if obs_norm is not None:
+                self.best_state.update(obs_norm.tensors())
         return score
 
     # -- checkpointing: plain data + tensors -------------------------------------------------------
@@ -306,7 +314,7 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.noise import NormalActionNoise
-    from stable_baselines3.common.vec_env import DummyVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     from . import checkpoint as ck
     from .augment import ContextResamplingEnv
@@ -319,6 +327,7 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
     n_envs = int(hp.pop("n_envs", 1))
     sigma = hp.pop("action_noise_sigma", None)
     pk = hp.pop("policy_kwargs")
+    normalize = hp.pop("normalize", False)
 
     probe = make(env)
     algos.check_action_space(algo, probe.action_space, env)
@@ -330,6 +339,8 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
 
     venv = DummyVecEnv([factory(i) for i in range(n_envs)])
     venv.seed(cfg.seed)
+    if normalize:
+        venv = VecNormalize(venv, **normalize)
     kwargs: dict[str, Any] = dict(hp)
     if sigma is not None:
         a_dim = int(np.prod(action_space.shape))
@@ -351,8 +362,12 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
         "weights": "inference part of the SB3 policy state_dict (prefixes "
                    + ", ".join(repr(p) for p in algos.INFERENCE_PREFIXES[algo]) + ")",
     })
+    obs_norm = ObsNormalizer.of(model.get_vec_normalize_env())
+    if obs_norm is not None:
+        manifest["observation"]["normalisation"] = obs_norm.manifest()
+        manifest["weights"] += "; the observation statistics of the best-weights step (obs_norm/...)"
     val = sample_train(env, feats, cfg.val_contexts, cfg.seed + VALIDATION_SEED_OFFSET)
-    validator = _Validator(env, feats, algo, val, cfg.val_episodes, manifest)
+    validator = _Validator(env, feats, algo, val, cfg.val_episodes, manifest, model.get_vec_normalize_env())
     every = int(resume["val_every_used"]) if resume else int(cfg.val_every or max(steps // 20, 1))
     ck_dir = Path(cfg.resume) if cfg.resume is not None else out / CHECKPOINT_DIR
     ck_every = cfg.checkpoint_every

@@ -32,9 +32,13 @@ class UniversalPolicy:
         manifest: the folder's manifest (plain data).
         dir: the folder it was loaded from (``None`` for a policy held in memory during training).
         discrete: whether actions are integers.
+        obs_normalizer: the frozen observation statistics of a policy trained with ``normalize``
+            (:class:`~forgetful.policy.normalize.ObsNormalizer`), else ``None``.
 
     Invariant: ``act`` sees the *normalised* context (value / feature norm) and the raw state and
-    builds ``[context, state]`` itself, so callers never lay out the observation by hand.
+    builds ``[context, state]`` itself, so callers never lay out the observation by hand; the
+    network applies the training's observation statistics (if any) to that row, so every caller
+    (J*, validation, evaluation, rollout actors) sees the same policy.
     """
 
     def __init__(self, manifest: dict[str, Any], net: Any, directory: Path | None = None):
@@ -48,6 +52,7 @@ class UniversalPolicy:
         self.discrete = isinstance(self.action_space, gym.spaces.Discrete)
         self.state_dim = int(manifest["observation"]["state_dim"])
         self.spec = get_spec(self.env)
+        self.obs_normalizer = getattr(net, "obs_norm", None)
 
     # -- loading ---------------------------------------------------------------------------------
     @classmethod

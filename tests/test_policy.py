@@ -197,3 +197,125 @@ def test_loading_a_policy_imports_no_training_module():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.strip() == "[]"
+
+
+# -- observation normalisation (normalize: SB3's VecNormalize, statistics frozen in the artifact) -----
+
+NORM_HP = {"n_envs": 2, "n_steps": 32, "batch_size": 32,
+           "policy_kwargs": {"net_arch": [32, 32], "activation": "relu"}, "normalize": True}
+NORM_RUN = dict(algo="ppo", steps=256, seed=2, progress=False, eval_episodes=1, n_eval_sets=1, eval_set_size=2,
+                eval_max_steps=20, val_contexts=2)
+ACROBOT = ("acrobot", ("LINK_MASS_1", "LINK_LENGTH_1"))
+
+
+def _random_rows(pol, n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    return (rng.normal(0, 2, (n, pol.state_dim)).astype(np.float32),
+            rng.uniform(0.5, 1.5, (n, len(pol.features))).astype(np.float32))
+
+
+def test_normalized_artifact_round_trips_and_acts_like_sb3(tmp_path, monkeypatch):
+    """Only the final weights are validated, so the artifact must hold the final weights and the final
+    VecNormalize statistics: loaded, it acts as SB3's policy.predict(vec_normalize.normalize_obs(obs))."""
+    from safetensors.torch import load_file
+
+    from forgetful.policy import train as tr
+
+    live = {}
+    real = tr._Validator.__call__
+
+    def spy(self, policy, step):
+        live.update(policy=policy, vn=self.vec_normalize)
+        return real(self, policy, step)
+    monkeypatch.setattr(tr._Validator, "__call__", spy)
+    out = train_policy(PolicyConfig(*ACROBOT, tmp_path / "a", overrides=NORM_HP, val_every=10_000, **NORM_RUN))
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["hyperparameters"]["normalize"] == {"norm_obs": True, "norm_reward": True, "clip_obs": 10.0,
+                                                 "clip_reward": 10.0, "epsilon": 1e-8, "gamma": 0.99}
+    assert m["observation"]["normalisation"]["epsilon"] == 1e-8 and m["observation"]["normalisation"]["clip_obs"] == 10
+    assert m["checkpoint"]["best_step"] == 256
+    vn = live["vn"]
+    t = load_file(str(out / "policy.safetensors"))
+    np.testing.assert_array_equal(t["obs_norm/mean"].numpy(), vn.obs_rms.mean)
+    np.testing.assert_array_equal(t["obs_norm/var"].numpy(), vn.obs_rms.var)
+    assert float(t["obs_norm/count"]) == vn.obs_rms.count == 256 + 2 + 1e-4  # every step's and reset's rows
+    pol = UniversalPolicy.load(out)
+    norm = pol.obs_normalizer
+    assert norm is not None and norm.epsilon == vn.epsilon and norm.clip_obs == vn.clip_obs
+    np.testing.assert_array_equal(norm.mean, vn.obs_rms.mean)
+    assert not np.allclose(norm.mean, 0.0) and not np.allclose(norm.var, 1.0)  # the statistics moved
+    s, c = _random_rows(pol, 512, 0)
+    want, _ = live["policy"].predict(vn.normalize_obs(augment(s, c)), deterministic=True)
+    np.testing.assert_array_equal(pol.act(s, c), want)
+    raw, _ = live["policy"].predict(augment(s, c), deterministic=True)
+    assert (raw != want).any()  # the normalisation changes the actions: the equality above is not vacuous
+    # frozen at inference: acting leaves the statistics as they were
+    before = norm.mean.copy(), norm.var.copy(), norm.count
+    pol.act(s * 3 + 1, c)
+    assert (norm.mean == before[0]).all() and (norm.var == before[1]).all() and norm.count == before[2]
+    with pytest.raises(ValueError):
+        norm.mean[0] = 1.0
+
+
+def test_best_weights_carry_the_statistics_of_their_step(tmp_path, monkeypatch):
+    """The validation scores are made to fall, so the first validation (step 64) keeps the best weights:
+    the artifact holds the statistics that validation saw, not the final ones."""
+    from forgetful.evaluate import returns
+
+    seen = []
+
+    def falling_scores(policy, contexts, episodes=10, seed=0, **kw):
+        nm = policy.obs_normalizer
+        seen.append((nm.mean.copy(), nm.var.copy(), nm.count))
+        return np.full(len(contexts), -float(len(seen)))
+    monkeypatch.setattr(returns, "true_returns", falling_scores)
+    out = train_policy(PolicyConfig(*ACROBOT, tmp_path / "b", overrides=NORM_HP, val_every=64, **NORM_RUN))
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["checkpoint"]["best_step"] == 64 and len(seen) == 5  # 64, 128, 192, 256 and the final weights
+    norm = UniversalPolicy.load(out).obs_normalizer
+    np.testing.assert_array_equal(norm.mean, seen[0][0])
+    np.testing.assert_array_equal(norm.var, seen[0][1])
+    assert norm.count == seen[0][2] == 64 + 2 + 1e-4 and seen[-1][2] == 256 + 2 + 1e-4
+
+
+def test_artifacts_without_normalisation_act_on_the_raw_observation():
+    """Every shipped artifact (trained without normalize) has no statistics and acts exactly as SB3's
+    own policy on [context, state], as before normalisation existed."""
+    from safetensors.torch import load_file
+
+    from forgetful.policy import algos
+    from forgetful.policy.shipped import shipped_policies
+
+    for _, _, folder in shipped_policies():
+        pol = UniversalPolicy.load(folder)
+        assert pol.obs_normalizer is None and "normalisation" not in pol.manifest["observation"]
+        assert not any(k.startswith("obs_norm/") for k in load_file(str(folder / "policy.safetensors")))
+        sb3 = algos.build_policy(pol.algorithm, algos.space_from_json(pol.manifest["observation"]["space"]),
+                                 pol.action_space, pol.manifest["policy_kwargs"])
+        sb3.load_state_dict(load_file(str(folder / "policy.safetensors")), strict=False)
+        s, c = _random_rows(pol, 256, 1)
+        want, _ = sb3.predict(augment(s, c), deterministic=True)
+        got = pol.act(s, c)
+        if pol.discrete:
+            np.testing.assert_array_equal(got, want, err_msg=folder.name)
+        else:
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-6, err_msg=folder.name)
+
+
+def test_normalize_bad_values_are_refused(tmp_path):
+    cases = [("dict(norm_obs=True, norm_reward=False)", "normalize must be true, false or an object"),
+             ({"norm_obs": True, "clip": 5}, "normalize key 'clip' is not a VecNormalize setting"),
+             ({"clip_obs": 0}, "normalize clip_obs must be a positive number, got 0"),
+             ({"gamma": 1.5}, "normalize gamma must be a positive number <= 1, got 1.5"),
+             ({"norm_reward": "yes"}, "normalize norm_reward must be true or false, got 'yes'")]
+    for value, msg in cases:
+        with pytest.raises(ForgetfulError, match=msg.replace("(", r"\(").replace(")", r"\)")):
+            train_policy(PolicyConfig(*ACROBOT, tmp_path / "x", steps=10, overrides={"normalize": value}))
+    assert not (tmp_path / "x").exists()
+    r = subprocess.run([FORGETFUL, "train-policy", "--env", "acrobot", "--features", "LINK_MASS_1", "--out",
+                        str(tmp_path / "y"), "--hp", '{"normalize": {"norm_obs": true, "clip": 5}}'],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        "error: normalize key 'clip' is not a VecNormalize setting (known: norm_obs, norm_reward, clip_obs, "
+        "clip_reward, epsilon, gamma)"]
+    assert not (tmp_path / "y").exists()

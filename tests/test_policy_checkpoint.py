@@ -71,7 +71,13 @@ def _stop_after_first_checkpoint(monkeypatch):
      {"learning_starts": 50, "train_freq": 4, "gradient_steps": 2, "target_update_interval": 40,
       "batch_size": 16, "policy_kwargs": SMALL_NET}, 300, 100),
     ("pendulum", ("g",), "sac", {"learning_starts": 50, "batch_size": 16, "policy_kwargs": SMALL_NET}, 200, 80),
-])
+    # with VecNormalize (rl-zoo's normalize: true): its statistics and return accumulator resume too
+    ("acrobot", ("LINK_MASS_1", "LINK_LENGTH_1"), "ppo",
+     {"n_envs": 2, "n_steps": 32, "batch_size": 32, "policy_kwargs": SMALL_NET, "normalize": True}, 256, 64),
+    ("mountaincar", ("gravity", "force"), "dqn",
+     {"learning_starts": 50, "train_freq": 4, "gradient_steps": 2, "target_update_interval": 40,
+      "batch_size": 16, "policy_kwargs": SMALL_NET, "normalize": {"norm_reward": True, "clip_obs": 5.0}}, 300, 100),
+], ids=["ppo-acrobot", "dqn-mountaincar", "sac-pendulum", "ppo-acrobot-normalize", "dqn-mountaincar-normalize"])
 def test_stopped_and_resumed_equals_uninterrupted(tmp_path, monkeypatch, env, feats, algo, hp, steps, every):
     common = dict(algo=algo, steps=steps, seed=5, overrides=hp, val_every=every, checkpoint_every=every,
                   **TINY_EVAL)
@@ -86,6 +92,15 @@ def test_stopped_and_resumed_equals_uninterrupted(tmp_path, monkeypatch, env, fe
     _assert_same_end(full, part)
     parts = json.loads((part / "manifest.json").read_text())["training_parts"]
     assert [p["from_step"] for p in parts] == [0, written[0]] and parts[-1]["envs_restarted"] == []
+    if "normalize" in hp:  # the same statistics: every observation counted once, none twice at the resume
+        vn = ck.read_checkpoint_meta(part / "checkpoint")["algorithm_state"]["vec_normalize"]
+        n_envs = hp.get("n_envs", 1)
+        assert vn["obs_rms"]["count"] == vn["ret_rms"]["count"] + n_envs == steps + n_envs + 1e-4
+        t = _tensors(part)
+        assert {"vec_normalize/obs_rms/mean", "vec_normalize/obs_rms/var", "vec_normalize/ret_rms/var",
+                "vec_normalize/returns", "vec_normalize/old_obs", "last_original_obs"} <= set(t)
+        w = load_file(str(part / "policy.safetensors"))
+        assert {"obs_norm/mean", "obs_norm/var", "obs_norm/count"} <= set(w)
 
 
 def test_killed_cli_run_resumes_bit_identically(tmp_path):

@@ -173,6 +173,8 @@ def train_policy(cfg: PolicyConfig) -> Path:
             raise CheckpointError(f"--resume {cfg.resume} is a checkpoint of environment {ck_env!r}, not {cfg.env!r}")
     env, feats, algo, steps = _resolve(cfg)
     resume = _check_resume(cfg, env, feats, algo, steps) if cfg.resume is not None else None
+    if resume is None and algo in algos.SB3_ALGOS:
+        _sb3_hparams(env, algo, steps, dict(cfg.overrides))  # bad overrides are refused before --out is made
     out = _prepare_out(cfg)
     train_set = sample_train(env, feats, cfg.n_train_contexts, cfg.seed)
     if algo in algos.BRAX_ALGOS:

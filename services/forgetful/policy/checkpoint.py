@@ -236,7 +236,7 @@ def algorithm_state(model) -> tuple[dict[str, Any], dict]:
     vn = model.get_vec_normalize_env()
     if vn is not None:
         data["vec_normalize"] = _split(_vec_normalize_state(vn), "vec_normalize", tensors)
-        if model._last_original_obs is not None:  # off-policy: the raw observations it stores next
+        if model._last_original_obs is not None:  # raw observations (what off-policy replay stores next)
             tensors["last_original_obs"] = torch.from_numpy(np.asarray(model._last_original_obs).copy())
     rb = getattr(model, "replay_buffer", None)
     if rb is not None:

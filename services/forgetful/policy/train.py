@@ -4,7 +4,8 @@
 episode), keeps the best weights by periodic deterministic evaluation on a few *validation*
 contexts (drawn from the training distribution with a seed of their own, never the evaluation
 sets), then writes the folder and computes J*(c) for every evaluation context (plus the
-default-context and random baselines, and the value of information they give). With
+default-context and random baselines, and the value of information they give). The ``normalize``
+hyperparameter wraps the env copies in SB3's ``VecNormalize`` (:mod:`forgetful.policy.normalize`). With
 ``checkpoint_every`` it also writes a resumable checkpoint (:mod:`forgetful.policy.checkpoint`)
 that ``resume`` continues.
 """
@@ -239,7 +240,7 @@ def _sb3_hparams(env: str, algo: str, steps: int, overrides: dict[str, Any]) -> 
             raise ForgetfulError(f"hyperparameter override {k!r} is not a setting of {algo} "
                                  f"(known: {', '.join(sorted(set(hp) | set(_SB3_ACCEPTED.get(algo, ()))))})")
         hp[k] = v
-    if "normalize" in hp:  # recorded as used: every VecNormalize setting
+    if "normalize" in hp:  # recorded as used: every VecNormalize setting (0.99: SB3's default gamma)
         hp["normalize"] = resolve_normalize(hp["normalize"], hp.get("gamma", 0.99))
     # A replay buffer or warm-up longer than the run is never used: cap both (recorded as used).
     if "buffer_size" in hp:

@@ -49,9 +49,13 @@ from torch import nn
 
 from ..errors import ForgetfulError
 
-#: scan lengths a run of steps is decomposed into (greedy, largest first): every step count runs
-#: exactly, with at most len(CHUNKS) compiled variants per batch shape and no padded steps.
-CHUNKS = (64, 8, 1)
+#: scan lengths a run of steps is cut into: as many full chunks of the largest as fit, then the
+#: remainder in one chunk of the smallest length that holds it, its unused steps skipped
+#: (``lax.cond``: they compute nothing and leave the weights and the Adam state as they are). So
+#: every step count runs exactly, with at most len(CHUNKS) compiled variants per batch shape, in
+#: few calls: a call costs about as much as one or two recurrent steps on top of its steps
+#: (docs/benchmarks.md), which (64, 8, 1) paid 9 times for 100 steps and this pays twice.
+CHUNKS = (64, 8)
 #: recurrent sequences are padded, per chunk, to a multiple of this (capped at the global length),
 #: so that a chunk of short trajectories does not pay for the longest one and the number of
 #: compiled variants stays small.
@@ -369,7 +373,7 @@ def _chunk_fn(model: nn.Module, recurrent: bool, lr: float):
 
     grad = jax.value_and_grad(loss_fn)
 
-    def body(carry, data):
+    def step(carry, data):
         p, (m, v) = carry
         (step_size, bc2_sqrt), batch = data[:2], data[2:]
         loss, g = grad(p, *batch)
@@ -381,13 +385,20 @@ def _chunk_fn(model: nn.Module, recurrent: bool, lr: float):
         p = tmap(lambda p_, m_, v_: p_ - step_size * (m_ / (jnp.sqrt(v_) / bc2_sqrt + EPS)), p, m, v)
         return (p, (m, v)), loss
 
-    def run(p, s, step_size, bc2_sqrt, *data):
-        (p, s), losses = jax.lax.scan(body, (p, s), (step_size, bc2_sqrt, *data))
+    def skip(carry, data):  # an unused step of the last chunk: nothing changes
+        return carry, jnp.zeros((), data[0].dtype)
+
+    def body(carry, data):
+        return jax.lax.cond(data[0], step, skip, carry, data[1:])
+
+    def run(p, s, active, step_size, bc2_sqrt, *data):
+        (p, s), losses = jax.lax.scan(body, (p, s), (active, step_size, bc2_sqrt, *data))
         return p, s, losses
 
     # one run, and several runs' models of this architecture at once (stacked on a leading axis;
-    # the step scalars are shared, since every model of a group takes the same number of steps)
-    _COMPILED[key] = (jax.jit(run), jax.jit(jax.vmap(run, in_axes=(0, 0, None, None) + (0,) * 3)))
+    # the step scalars and the active flags are shared, since every model of a group takes the
+    # same number of steps, so the skip stays a branch under vmap)
+    _COMPILED[key] = (jax.jit(run), jax.jit(jax.vmap(run, in_axes=(0, 0, None, None, None) + (0,) * 3)))
     return _COMPILED[key]
 
 
@@ -401,14 +412,34 @@ def _structure_key(model: nn.Module, recurrent: bool) -> tuple:
             _rnn_structure(model) if recurrent else tuple(op for op, _ in _mlp_structure(model)))
 
 
-def _chunks(steps: int) -> list[tuple[int, int]]:
-    """(start, length) of consecutive scans covering ``steps`` with lengths from ``CHUNKS``."""
-    out, i = [], 0
-    for c in CHUNKS:
-        while steps - i >= c:
-            out.append((i, c))
-            i += c
+def _chunks(steps: int) -> list[tuple[int, int, int]]:
+    """(start, steps, length) of consecutive scans covering ``steps``: full chunks of the largest
+    of ``CHUNKS``, then the remainder in the smallest chunk length that holds it."""
+    big = CHUNKS[0]
+    out = [(i, big, big) for i in range(0, steps - steps % big, big)]
+    rest = steps % big
+    if rest:
+        out.append((steps - rest, rest, min(c for c in CHUNKS if c >= rest)))
     return out
+
+
+def _pad_steps(a: np.ndarray, length: int, fill=0) -> np.ndarray:
+    """``a`` (steps, ...) padded along its first axis to ``length`` with ``fill``."""
+    if len(a) == length:
+        return a
+    return np.concatenate([a, np.full((length - len(a),) + a.shape[1:], fill, a.dtype)])
+
+
+def _step_scalars(lr: float, done: int, n: int, length: int, dtype) -> tuple[np.ndarray, ...]:
+    """(active, step_size, bc2_sqrt) of a chunk of ``length`` whose first ``n`` steps are Adam
+    steps ``done + 1 ... done + n``. The bias corrections are computed in double precision on the
+    host, as torch computes them from a Python float step count (in float32, 1 - 0.999**t is off
+    by ~1e-5 relative at t = 1); the unused steps get the last real step's (they are skipped)."""
+    t = np.arange(done + 1, done + length + 1, dtype=np.float64)
+    t[n:] = done + n
+    step_size = (lr / (1.0 - BETAS[0] ** t)).astype(dtype)
+    bc2_sqrt = np.sqrt(1.0 - BETAS[1] ** t).astype(dtype)
+    return np.arange(length) < n, step_size, bc2_sqrt
 
 
 class FastTrainer:
@@ -443,23 +474,23 @@ class FastTrainer:
             for n, p in self.model.named_parameters():
                 p.copy_(torch.from_numpy(np.array(self._params[n])))
 
-    def _scan(self, parts: Sequence[np.ndarray]) -> np.ndarray:
-        n = len(parts[0])
-        # bias corrections in double precision on the host, as torch computes them from a Python
-        # float step count (in float32, 1 - 0.999**t is off by ~1e-5 relative at t = 1)
-        t = np.arange(self.steps + 1, self.steps + n + 1, dtype=np.float64)
-        step_size = (self.lr / (1.0 - BETAS[0] ** t)).astype(self.dtype)
-        bc2_sqrt = np.sqrt(1.0 - BETAS[1] ** t).astype(self.dtype)
-        dev = [self._jax.device_put(a, self._cpu) for a in (step_size, bc2_sqrt, *parts)]
+    def _scan(self, n: int, parts: Sequence[np.ndarray]):
+        """One compiled call over a chunk whose first ``n`` steps are real; their losses."""
+        scalars = _step_scalars(self.lr, self.steps, n, len(parts[0]), self.dtype)
+        dev = [self._jax.device_put(a, self._cpu) for a in (*scalars, *parts)]
         self._params, self._state, losses = self._run(self._params, self._state, *dev)
         self.steps += n
-        return losses
+        return losses[:n]
 
     def run_mlp(self, X, Y, batches) -> np.ndarray:
         X, Y = np.asarray(X, self.dtype), np.asarray(Y, self.dtype)
         idx, w = _as_batches(batches)
         w = w.astype(self.dtype)
-        out = [self._scan((X[idx[a:a + n]], Y[idx[a:a + n]], w[a:a + n])) for a, n in _chunks(len(idx))]
+        out = []
+        for a, n, length in _chunks(len(idx)):
+            # the unused steps of the last chunk: row 0 with weight 1 (skipped, never computed)
+            ii, ww = _pad_steps(idx[a:a + n], length), _pad_steps(w[a:a + n], length, 1)
+            out.append(self._scan(n, (X[ii], Y[ii], ww)))
         return np.concatenate([np.asarray(o, np.float64) for o in out]) if out else np.zeros(0)
 
     def run_seq(self, x, y, m, batches) -> np.ndarray:
@@ -469,11 +500,12 @@ class FastTrainer:
         lengths = m.sum(1).astype(np.int64)
         T = x.shape[1]
         out = []
-        for a, n in _chunks(len(idx)):
-            ii, ww = idx[a:a + n], w[a:a + n]
-            t = min(T, -(-int(lengths[ii].max()) // SEQ_BUCKET) * SEQ_BUCKET)
-            # the padded trajectories of a short batch: index 0 with mask 0 (no weight in the loss)
-            out.append(self._scan((x[ii, :t], y[ii], m[ii, :t] * ww[:, :, None])))
+        for a, n, length in _chunks(len(idx)):
+            t = min(T, -(-int(lengths[idx[a:a + n]].max()) // SEQ_BUCKET) * SEQ_BUCKET)
+            # the padded trajectories of a short batch: index 0 with mask 0 (no weight in the
+            # loss); the unused steps of the last chunk: index 0 with weight 1 (skipped)
+            ii, ww = _pad_steps(idx[a:a + n], length), _pad_steps(w[a:a + n], length, 1)
+            out.append(self._scan(n, (x[ii, :t], y[ii], m[ii, :t] * ww[:, :, None])))
         return np.concatenate([np.asarray(o, np.float64) for o in out]) if out else np.zeros(0)
 
 
@@ -509,14 +541,11 @@ class GroupTrainer:
             t._params = {k: v[i] for k, v in self._params.items()}
             t.write_back()
 
-    def _scan(self, parts: Sequence[np.ndarray]) -> np.ndarray:
-        n = parts[0].shape[1]
-        t = np.arange(self.steps + 1, self.steps + n + 1, dtype=np.float64)
-        step_size = (self.trainers[0].lr / (1.0 - BETAS[0] ** t)).astype(np.float32)
-        bc2_sqrt = np.sqrt(1.0 - BETAS[1] ** t).astype(np.float32)
-        self._params, self._state, losses = self._run(self._params, self._state, step_size, bc2_sqrt, *parts)
+    def _scan(self, n: int, parts: Sequence[np.ndarray]) -> np.ndarray:
+        scalars = _step_scalars(self.trainers[0].lr, self.steps, n, parts[0].shape[1], np.float32)
+        self._params, self._state, losses = self._run(self._params, self._state, *scalars, *parts)
         self.steps += n
-        return np.asarray(losses, np.float64)  # (models, steps)
+        return np.asarray(losses, np.float64)[:, :n]  # (models, steps)
 
     def _batches(self, batches) -> list[tuple[np.ndarray, np.ndarray]]:
         out = [_as_batches(b) for b in batches]
@@ -531,9 +560,12 @@ class GroupTrainer:
         data = [(np.asarray(X, np.float32), np.asarray(Y, np.float32)) for X, Y in data]
         bw = self._batches(batches)
         out = []
-        for a, n in _chunks(len(bw[0][0])):
-            parts = [(X[i[a:a + n]], Y[i[a:a + n]], w[a:a + n]) for (X, Y), (i, w) in zip(data, bw)]
-            out.append(self._scan([np.stack(p) for p in zip(*parts)]))
+        for a, n, length in _chunks(len(bw[0][0])):
+            parts = []
+            for (X, Y), (i, w) in zip(data, bw):
+                ii, ww = _pad_steps(i[a:a + n], length), _pad_steps(w[a:a + n], length, 1)
+                parts.append((X[ii], Y[ii], ww))
+            out.append(self._scan(n, [np.stack(p) for p in zip(*parts)]))
         return np.concatenate(out, axis=1) if out else np.zeros((len(data), 0))
 
     def run_seq(self, data, batches) -> np.ndarray:
@@ -541,18 +573,18 @@ class GroupTrainer:
         bw = self._batches(batches)
         T = max(x.shape[1] for x, _, _ in data)
         out = []
-        for a, n in _chunks(len(bw[0][0])):
+        for a, n, length in _chunks(len(bw[0][0])):
             need = max(int(m.sum(1)[i[a:a + n]].max()) for (_, _, m), (i, _) in zip(data, bw))
             t = min(T, -(-need // SEQ_BUCKET) * SEQ_BUCKET)
             parts = []
             for (x, y, m), (i, w) in zip(data, bw):
-                ii = i[a:a + n]
-                xb, mb = x[ii, :t], m[ii, :t] * w[a:a + n][:, :, None]
+                ii, ww = _pad_steps(i[a:a + n], length), _pad_steps(w[a:a + n], length, 1)
+                xb, mb = x[ii, :t], m[ii, :t] * ww[:, :, None]
                 if xb.shape[2] < t:  # a model whose trajectories are all shorter than the group's
                     xb = np.pad(xb, ((0, 0), (0, 0), (0, t - xb.shape[2]), (0, 0)))
                     mb = np.pad(mb, ((0, 0), (0, 0), (0, t - mb.shape[2])))
                 parts.append((xb, y[ii], mb))
-            out.append(self._scan([np.stack(p) for p in zip(*parts)]))
+            out.append(self._scan(n, [np.stack(p) for p in zip(*parts)]))
         return np.concatenate(out, axis=1) if out else np.zeros((len(data), 0))
 
 

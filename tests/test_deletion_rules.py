@@ -98,6 +98,41 @@ def test_age_weighted_run_deletes_nothing_and_trains_the_fixed_amount(ray_cluste
     assert res["rounds"][-1]["store_trajectories"] == sum(r["collected_trajectories"] for r in res["rounds"])
 
 
+@pytest.mark.parametrize("arch", ["mlp-narrow", "lstm"])
+def test_adaptive_candidates_trained_together_score_as_trained_one_by_one(arch: str) -> None:
+    """choose_alpha trains its candidates together (compiled, one call per chunk for all alphas)
+    under fixed steps: the same losses and choice as the eager loop training each in turn."""
+    from forgetful.estimator.features import HistoryLayout
+    from forgetful.estimator.fused import jax_available
+    from forgetful.estimator.models import EstimatorSpec, build
+    from forgetful.estimator.training import TrainConfig, make_example
+    from forgetful.learner.adaptive import choose_alpha
+
+    if not jax_available():
+        pytest.skip("jax is not installed (the candidates are trained one by one)")
+    layout = HistoryLayout(3, 1, 2, False)
+    stored = [t for r in (1, 2, 3) for t in make_round("ad", r, 24, T=40 + 5 * r)]
+    spec = EstimatorSpec(arch, layout.input_dim, 2)
+    torch.manual_seed(0)
+    start = build(spec).state_dict()
+
+    def example(t):
+        return make_example(layout, t.observations, t.actions, t.context / 2.0)
+
+    choices = {}
+    for backend in ("auto", "eager"):
+        cfg = TrainConfig(batch_size=2 if spec.recurrent else 64, steps=20, val_fraction=0.0,
+                          protocol="fixed-steps", backend=backend)
+        choices[backend] = choose_alpha(Deletion.adaptive([0.5, 0.8, 1.0]), stored, 3, 7, spec, start, cfg,
+                                        example, round_seed=3007)
+    a, e = choices["auto"], choices["eager"]
+    assert set(a.losses) == set(e.losses) == {0.5, 0.8, 1.0} and a.held_out == e.held_out
+    for alpha in e.losses:
+        assert a.losses[alpha] == pytest.approx(e.losses[alpha], rel=1e-4)
+    assert len(set(e.losses.values())) == 3  # the candidates differ: the comparison is not of one model
+    assert a.alpha == e.alpha
+
+
 def test_adaptive_chooses_from_store_data_only(ray_cluster, tmp_path) -> None:
     """Planted evaluation contexts (all at one extreme) change nothing of the choice."""
     from forgetful.policy import shipped_policy_dir

@@ -15,6 +15,7 @@ from forgetful.errors import ForgetfulError
 from forgetful.estimator.features import HistoryLayout
 from forgetful.estimator.fused import EagerTrainer, FastTrainer, GroupTrainer, jax_available, make_trainer
 from forgetful.estimator.models import ARCHITECTURES, EstimatorSpec, build
+from forgetful.estimator.training import Example, TrainConfig, train_round, train_rounds_together
 from forgetful.estimator.weights import EstimatorIdentity, load_weights, serialise
 
 pytestmark = pytest.mark.skipif(not jax_available(), reason="jax is not installed (the eager loop is used)")
@@ -146,6 +147,44 @@ def test_a_group_of_runs_trains_each_model_as_the_eager_loop_would() -> None:
         _assert_same_round("lstm", ref[k].model, group.trainers[k].model, le, lg[k])
     with pytest.raises(ForgetfulError, match="same number of steps"):
         group.run_seq(data, [batches[0], batches[1][:3]])
+
+
+@pytest.mark.parametrize("arch", ARCHITECTURES)
+def test_candidates_trained_together_each_equal_their_own_eager_round(arch: str) -> None:
+    """What the adaptive rule does each round: copies of one start state trained on different
+    survivor sets (different sizes and lengths) under fixed steps, together in one compiled call
+    per chunk; each equals its own train_round on the eager loop (same minibatches, losses and
+    weights to 1e-4). The step count leaves a partly used last chunk."""
+    rng = np.random.default_rng(5)
+    torch.manual_seed(5)
+    spec = EstimatorSpec(arch, D, F)
+    start = build(spec)
+    x, c, m = _trajectories(rng, 30)
+    pool = [Example(x[i, :int(m[i].sum())], c[i]) for i in range(30)]
+    trains = [pool[:30], pool[4:20], pool[10:19]]  # survivors of three alphas, with the usual nesting
+    vals = [pool[:3], [], pool[1:2]]
+    cfg = TrainConfig(batch_size=2 if spec.recurrent else 64, steps=21 if spec.recurrent else 75, val_fraction=0.0,
+                      protocol="fixed-steps", backend="auto")
+    together = [copy.deepcopy(start) for _ in trains]
+    reps = train_rounds_together(together, spec.recurrent, trains, vals, cfg, round_seed=11)
+    assert {r.backend for r in reps} == {"jax-group"}
+    eager_cfg = TrainConfig(**{**cfg.__dict__, "backend": "eager"})
+    for k, (train, val) in enumerate(zip(trains, vals)):
+        alone = copy.deepcopy(start)
+        ref = train_round(alone, spec.recurrent, train, val, eager_cfg, round_seed=11)
+        assert ref.backend == "eager" and reps[k].gradient_steps == ref.gradient_steps == cfg.steps
+        assert reps[k].samples_processed == ref.samples_processed
+        assert reps[k].train_loss == pytest.approx(ref.train_loss, rel=1e-4)
+        assert (reps[k].val_loss is None) == (ref.val_loss is None)
+        if ref.val_loss is not None:
+            assert reps[k].val_loss == pytest.approx(ref.val_loss, rel=1e-4)
+        for (name, pe), pt in zip(alone.named_parameters(), together[k].parameters()):
+            assert _rel(pt.detach(), pe.detach()) < 1e-4, (arch, k, name)
+    # early stopping takes a different number of steps per model: each is trained on its own
+    es = TrainConfig.for_arch(arch, max_epochs=2, min_epochs=1)
+    one_by_one = train_rounds_together([copy.deepcopy(start) for _ in trains[:2]], spec.recurrent, trains[:2],
+                                       vals[:2], es, round_seed=11)
+    assert [r.epochs for r in one_by_one] == [2, 2] and {r.backend for r in one_by_one} == {"jax"}
 
 
 def test_make_trainer_backends_and_refusals() -> None:

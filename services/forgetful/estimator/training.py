@@ -237,6 +237,15 @@ def weighted_batches(weights: torch.Tensor, batch_size: int, steps: int, gen: to
     return torch.multinomial(weights, steps * batch_size, replacement=True, generator=gen).view(steps, batch_size)
 
 
+def _mean_reference(train: Sequence[Example], val: Sequence[Example]) -> float | None:
+    """The loss of predicting the training targets' mean on the validation split (window-weighted)."""
+    if not val:
+        return None
+    ty = np.concatenate([np.broadcast_to(e.y, (len(e.x), e.y.shape[0])) for e in train])
+    vy = np.concatenate([np.broadcast_to(e.y, (len(e.x), e.y.shape[0])) for e in val])
+    return float(((vy - ty.mean(0)) ** 2).mean())
+
+
 def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val: Sequence[Example],
                 cfg: TrainConfig, round_seed: int,
                 on_epoch: Callable[[int, nn.Module, float, float | None], None] | None = None,
@@ -273,12 +282,7 @@ def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val
         X, Y = _stack_windows(train)
         Xn, Yn = X.numpy(), Y.numpy()
 
-    # predict-the-mean reference on the validation split (window-weighted)
-    mean_ref = None
-    if val:
-        ty = np.concatenate([np.broadcast_to(e.y, (len(e.x), e.y.shape[0])) for e in train])
-        vy_np = np.concatenate([np.broadcast_to(e.y, (len(e.x), e.y.shape[0])) for e in val])
-        mean_ref = float(((vy_np - ty.mean(0)) ** 2).mean())
+    mean_ref = _mean_reference(train, val)
 
     def run(batches: list[np.ndarray]) -> tuple[float, int]:
         """Adam steps over ``batches``; (sum of loss x samples, samples), window- or step-weighted."""
@@ -344,3 +348,57 @@ def train_round(model: nn.Module, recurrent: bool, train: Sequence[Example], val
                        train_samples=n_train, val_samples=n_val, samples_processed=processed,
                        seconds=time.perf_counter() - t0, gradient_steps=steps_taken, history=history,
                        backend=trainer.backend)
+
+
+def train_rounds_together(models: Sequence[nn.Module], recurrent: bool, trains: Sequence[Sequence[Example]],
+                          vals: Sequence[Sequence[Example]], cfg: TrainConfig, round_seed: int) -> list[TrainReport]:
+    """``train_round(models[k], recurrent, trains[k], vals[k], cfg, round_seed)`` for every k, the
+    models of one architecture trained together where that gives the same steps.
+
+    Under a fixed number of steps (``cfg.steps > 0``) with the compiled backend every model takes
+    the same number of steps, so all of them run in one compiled call per chunk
+    (:class:`~forgetful.estimator.fused.GroupTrainer`); each model draws its own minibatches from
+    its own generator seeded by ``round_seed``, exactly as its own ``train_round`` would, and
+    ends on the same weights and losses within float tolerance (tests/test_fused_training.py).
+    Otherwise (epochs with early stopping, whose step counts differ by model, or the eager
+    backend) each model is trained by its own ``train_round``.
+    """
+    from .fused import GroupTrainer, jax_available
+
+    if len(models) != len(trains) or len(models) != len(vals):
+        raise ValueError(f"{len(models)} models for {len(trains)} training and {len(vals)} validation sets")
+    trains = [[e for e in t if len(e.x)] for t in trains]
+    vals = [[e for e in v if len(e.x)] for v in vals]
+    if any(not t for t in trains):
+        raise ValueError("no training data: the store holds no trajectory on the training side of the split")
+    if (len(models) < 2 or cfg.steps <= 0 or cfg.backend == "eager"
+            or (cfg.backend == "auto" and not jax_available())):
+        return [train_round(m, recurrent, t, v, cfg, round_seed=round_seed) for m, t, v in zip(models, trains, vals)]
+    t0 = time.perf_counter()
+    group = GroupTrainer(list(models), recurrent, cfg.lr)
+    data, batches, step_w = [], [], []
+    for train in trains:
+        gen = torch.Generator().manual_seed(int(round_seed) & 0x7FFFFFFF)  # as train_round seeds it
+        if recurrent:
+            x, y, m = (t.numpy() for t in _pad(train))
+            data.append((x, y, m))
+            b = step_batches(len(train), cfg.batch_size, cfg.steps, gen).numpy()
+            step_w.append(m.sum(1)[b].sum(1).astype(np.float64))
+        else:
+            X, Y = _stack_windows(train)
+            data.append((X.numpy(), Y.numpy()))
+            b = step_batches(X.shape[0], cfg.batch_size, cfg.steps, gen).numpy()
+            step_w.append(np.full(len(b), b.shape[1], np.float64))
+        batches.append(b)
+    losses = group.run_seq(data, batches) if recurrent else group.run_mlp(data, batches)
+    group.write_back()
+    seconds = time.perf_counter() - t0
+    reports = []
+    for k, (model, train, val) in enumerate(zip(models, trains, vals)):
+        cnt = int(step_w[k].sum())
+        reports.append(TrainReport(
+            train_loss=float((losses[k] * step_w[k]).sum()) / max(cnt, 1), val_loss=loss_on(model, recurrent, val),
+            val_loss_predict_mean=_mean_reference(train, val), epochs=None,
+            train_samples=sum(len(e.x) for e in train), val_samples=sum(len(e.x) for e in val),
+            samples_processed=cnt, seconds=seconds, gradient_steps=cfg.steps, backend=group.backend))
+    return reports

@@ -4,7 +4,8 @@ At the end of round i the store holds every surviving trajectory; which alpha of
 to delete with is decided by what it would do to the next training: for each candidate alpha,
 the survivors that random deletion at alpha would leave (the store's own plan,
 :func:`~forgetful.store.deletion.plan_deletion`, so the same ids) train a copy of the estimator from
-the weights round i started from, under the run's protocol, and the copy is scored on round i's
+the weights round i started from, under the run's protocol (all the copies in one compiled
+call where the protocol takes a fixed number of steps), and the copy is scored on round i's
 held-out trajectories - the data collected with the estimator closest to the one that will be
 deployed. The alpha with the lowest loss is chosen (ties: the larger alpha, which keeps more).
 
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 from ..estimator.models import build
-from ..estimator.training import Example, TrainConfig, is_validation, loss_on, train_round
+from ..estimator.training import Example, TrainConfig, is_validation, loss_on, train_rounds_together
 from ..store import Deletion, Trajectory
 from ..store.deletion import plan_deletion
 
@@ -57,19 +58,24 @@ def choose_alpha(deletion: Deletion, stored: Sequence[Trajectory], round_: int, 
     held_ids = {t.id for t in held}
     held_ex = [example(t) for t in held]
     members = [(t.id, t.round, t.steps) for t in stored]
-    losses = {}
+    candidates = []  # (alpha, train, val) of every alpha that leaves training data
     for a in deletion.alpha_set:
         gone = set(plan_deletion(members, deletion.chosen(a), seed, round_))
         keep = [t for t in stored if t.id not in gone and t.id not in held_ids]
         train, val = [], []
         for t in keep:
             (val if train_cfg.validation_side(t.id, t.round, round_, seed) else train).append(example(t))
-        if not train:
-            continue
-        model = build(spec)
-        model.load_state_dict(start_state)
-        train_round(model, spec.recurrent, train, val, train_cfg, round_seed=round_seed)
-        losses[a] = loss_on(model, spec.recurrent, held_ex)
+        if train:
+            candidates.append((a, train, val))
+    models = []
+    for _ in candidates:
+        models.append(build(spec))
+        models[-1].load_state_dict(start_state)
+    # the candidates are trained together where that takes the same steps (fixed steps: one
+    # compiled call for all of them), else one after the other; each as its own train_round
+    train_rounds_together(models, spec.recurrent, [c[1] for c in candidates], [c[2] for c in candidates],
+                          train_cfg, round_seed=round_seed)
+    losses = {a: loss_on(model, spec.recurrent, held_ex) for (a, _, _), model in zip(candidates, models)}
     if not losses:
         raise ValueError(f"round {round_}: no candidate alpha leaves training data")
     best = min(losses, key=lambda a: (losses[a], -a))

@@ -62,6 +62,12 @@ def test_bench_learner_quick_reports_every_estimator() -> None:
         assert res["train_round"][k] > 0, (k, res["train_round"][k])
     if res["backend"] == "jax":  # a fresh learner process, empty compilation cache, then a filled one
         assert res["first_round_seconds"]["cold"] > 0 and res["first_round_seconds"]["cached"] > 0
+    # the adaptive rule's candidates: trained one by one and together, side by side
+    assert set(res["adaptive_candidates"]) == {"mlp-narrow", "lstm"}
+    for arch, fig in res["adaptive_candidates"].items():
+        assert fig["candidates"] == 4 and fig["steps_per_candidate"] > 0, (arch, fig)
+        assert fig["one_by_one_seconds"] > 0 and fig["together_seconds"] > 0 and fig["speedup"] > 0, (arch, fig)
+        assert fig["together_backend"] == ("jax-group" if res["backend"] == "jax" else "eager"), (arch, fig)
 
 
 def test_bench_rejects_unknown_part() -> None:

@@ -580,6 +580,58 @@ def _group_figures(model, data: tuple, batches, samples: int, eager_rate, reps: 
             "group_ratio_vs_eager": g / e}
 
 
+#: the adaptive figure: alphas of the candidate set, and its fixed steps per candidate (full, quick)
+ADAPTIVE_ALPHAS = (0.5, 0.8, 0.9, 1.0)
+ADAPTIVE_STEPS = {"mlp-narrow": (200, 16), "lstm": (200, 16)}
+
+
+def _adaptive_candidates(quick: bool) -> dict:
+    """The adaptive rule's training phase: one candidate per alpha of ``ADAPTIVE_ALPHAS`` trained
+    from the same start on nested survivor sets (fixed steps), one by one (``train_round`` each,
+    what ``learner/adaptive.py`` did before) against together (``train_rounds_together``, one
+    compiled call per chunk for all); seconds per round, median of alternating repetitions."""
+    from ..estimator.features import HistoryLayout
+    from ..estimator.models import EstimatorSpec, build
+    from ..estimator.training import TrainConfig, make_example, train_round, train_rounds_together
+
+    rng = np.random.default_rng(0)
+    layout = HistoryLayout(3, 1, 4, False)
+    pool = [make_example(layout, rng.normal(size=(201, 3)).astype(np.float32),
+                         rng.normal(size=(200, 1)).astype(np.float32), rng.uniform(0.5, 1.5, size=1))
+            for _ in range(100)]
+    out: dict = {}
+    for arch, (full, short) in ADAPTIVE_STEPS.items():
+        spec = EstimatorSpec(arch, layout.input_dim, 1)
+        torch.manual_seed(0)
+        start = build(spec).state_dict()
+        trains = [pool[:int(round(a * len(pool)))] for a in ADAPTIVE_ALPHAS]
+        cfg = TrainConfig.for_run("fixed-steps", arch, steps=short if quick else full)
+
+        def models() -> list:
+            ms = [build(spec) for _ in trains]
+            for m in ms:
+                m.load_state_dict(start)
+            return ms
+
+        def one_by_one() -> float:
+            ms, t0 = models(), time.perf_counter()
+            backend = {train_round(m, spec.recurrent, t, [], cfg, round_seed=1).backend for m, t in zip(ms, trains)}
+            out.setdefault(arch, {})["one_by_one_backend"] = backend.pop()
+            return 1.0 / (time.perf_counter() - t0)
+
+        def together() -> float:
+            ms, t0 = models(), time.perf_counter()
+            reps = train_rounds_together(ms, spec.recurrent, trains, [[] for _ in trains], cfg, round_seed=1)
+            out.setdefault(arch, {})["together_backend"] = reps[0].backend
+            return 1.0 / (time.perf_counter() - t0)
+
+        t, o = _alternate(together, one_by_one, 3)
+        out[arch].update({"candidates": len(trains), "steps_per_candidate": cfg.steps,
+                          "batch_size": cfg.batch_size, "one_by_one_seconds": 1.0 / o,
+                          "together_seconds": 1.0 / t, "speedup": t / o})
+    return out
+
+
 def bench_learner(quick: bool = False, archs: tuple[str, ...] = ("mlp-wide", "mlp-narrow", "lstm", "gru")) -> dict:
     """Each estimator's training steps (``estimator.fused``: the compiled loop, or the eager one
     where JAX is missing) against the eager PyTorch loop on the same model, minibatches and Adam,
@@ -613,6 +665,8 @@ def bench_learner(quick: bool = False, archs: tuple[str, ...] = ("mlp-wide", "ml
         group = {}
         if recurrent and fast.backend == "jax":
             group = _group_figures(model, data, batches, samples, rate(eager), reps)
+            # against the compiled loop training one (its rate from this call's alternation above)
+            group["group_ratio_vs_compiled"] = group["group_samples_per_second"] / f
         per[arch] = {
             "backend": fast.backend, "batch_size": LEARNER_BATCH[arch], "steps_per_call": len(batches),
             "samples_per_call": samples, "repetitions": reps,
@@ -632,6 +686,7 @@ def bench_learner(quick: bool = False, archs: tuple[str, ...] = ("mlp-wide", "ml
               "ceiling_samples_per_second", "ratio_vs_ceiling"):
         out[k] = top[k]
     out["train_round"] = _train_round_vs_bare(quick)
+    out["adaptive_candidates"] = _adaptive_candidates(quick)
     if top["backend"] == "jax":
         out["first_round_seconds"] = _first_round_cold_vs_cached()
     return out

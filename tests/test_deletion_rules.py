@@ -100,8 +100,9 @@ def test_age_weighted_run_deletes_nothing_and_trains_the_fixed_amount(ray_cluste
 
 @pytest.mark.parametrize("arch", ["mlp-narrow", "lstm"])
 def test_adaptive_candidates_trained_together_score_as_trained_one_by_one(arch: str) -> None:
-    """choose_alpha trains its candidates together (compiled, one call per chunk for all alphas)
-    under fixed steps: the same losses and choice as the eager loop training each in turn."""
+    """choose_alpha under fixed steps (recurrent candidates trained together, one compiled call per
+    chunk for all alphas; MLP candidates compiled one by one): the same losses and choice as the
+    eager loop training each in turn."""
     from forgetful.estimator.features import HistoryLayout
     from forgetful.estimator.fused import jax_available
     from forgetful.estimator.models import EstimatorSpec, build

@@ -53,8 +53,8 @@ from ..errors import ForgetfulError
 #: remainder in one chunk of the smallest length that holds it, its unused steps skipped
 #: (``lax.cond``: they compute nothing and leave the weights and the Adam state as they are). So
 #: every step count runs exactly, with at most len(CHUNKS) compiled variants per batch shape, in
-#: few calls: a call costs about as much as one or two recurrent steps on top of its steps
-#: (docs/benchmarks.md), which (64, 8, 1) paid 9 times for 100 steps and this pays twice.
+#: few calls: a call costs about one recurrent step on top of its steps (docs/benchmarks.md),
+#: which (64, 8, 1) paid 9 times for 100 steps and this pays twice.
 CHUNKS = (64, 8)
 #: recurrent sequences are padded, per chunk, to a multiple of this (capped at the global length),
 #: so that a chunk of short trajectories does not pay for the longest one and the number of

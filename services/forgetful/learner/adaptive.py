@@ -4,8 +4,8 @@ At the end of round i the store holds every surviving trajectory; which alpha of
 to delete with is decided by what it would do to the next training: for each candidate alpha,
 the survivors that random deletion at alpha would leave (the store's own plan,
 :func:`~forgetful.store.deletion.plan_deletion`, so the same ids) train a copy of the estimator from
-the weights round i started from, under the run's protocol (all the copies in one compiled
-call where the protocol takes a fixed number of steps), and the copy is scored on round i's
+the weights round i started from, under the run's protocol (a recurrent estimator's copies in one
+compiled call where the protocol takes a fixed number of steps), and the copy is scored on round i's
 held-out trajectories - the data collected with the estimator closest to the one that will be
 deployed. The alpha with the lowest loss is chosen (ties: the larger alpha, which keeps more).
 
@@ -19,7 +19,8 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 from ..estimator.models import build
-from ..estimator.training import Example, TrainConfig, is_validation, loss_on, train_rounds_together
+from ..estimator.training import (Example, TrainConfig, is_validation, loss_on, train_round,
+                                  train_rounds_together)
 from ..store import Deletion, Trajectory
 from ..store.deletion import plan_deletion
 
@@ -71,10 +72,16 @@ def choose_alpha(deletion: Deletion, stored: Sequence[Trajectory], round_: int, 
     for _ in candidates:
         models.append(build(spec))
         models[-1].load_state_dict(start_state)
-    # the candidates are trained together where that takes the same steps (fixed steps: one
-    # compiled call for all of them), else one after the other; each as its own train_round
-    train_rounds_together(models, spec.recurrent, [c[1] for c in candidates], [c[2] for c in candidates],
-                          train_cfg, round_seed=round_seed)
+    # recurrent candidates are trained together where that takes the same steps (fixed steps: one
+    # compiled call for all of them), else one after the other; each as its own train_round. MLP
+    # candidates one after the other: together they were 0.80-1.16x as fast (three paired
+    # `bench learner` calls, docs/benchmarks.md), recurrent ones 1.09-2.05x
+    trains, vals = [c[1] for c in candidates], [c[2] for c in candidates]
+    if spec.recurrent:
+        train_rounds_together(models, True, trains, vals, train_cfg, round_seed=round_seed)
+    else:
+        for model, train, val in zip(models, trains, vals):
+            train_round(model, False, train, val, train_cfg, round_seed=round_seed)
     losses = {a: loss_on(model, spec.recurrent, held_ex) for (a, _, _), model in zip(candidates, models)}
     if not losses:
         raise ValueError(f"round {round_}: no candidate alpha leaves training data")

@@ -588,8 +588,9 @@ ADAPTIVE_STEPS = {"mlp-narrow": (200, 16), "lstm": (200, 16)}
 def _adaptive_candidates(quick: bool) -> dict:
     """The adaptive rule's training phase: one candidate per alpha of ``ADAPTIVE_ALPHAS`` trained
     from the same start on nested survivor sets (fixed steps), one by one (``train_round`` each,
-    what ``learner/adaptive.py`` did before) against together (``train_rounds_together``, one
-    compiled call per chunk for all); seconds per round, median of alternating repetitions."""
+    what ``learner/adaptive.py`` did before for every estimator) against together (``train_rounds_together``, one
+    compiled call per chunk for all); seconds per round, median of alternating repetitions. (The
+    rule groups only recurrent candidates; the MLP figure is the measurement behind that.)"""
     from ..estimator.features import HistoryLayout
     from ..estimator.models import EstimatorSpec, build
     from ..estimator.training import TrainConfig, make_example, train_round, train_rounds_together

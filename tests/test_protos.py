@@ -55,11 +55,8 @@ def test_every_field_commented_and_next_free_noted(name):
 
 
 def test_messages_round_trip():
-    from forgetful.proto import round_pb2, weights_pb2
+    from forgetful.proto import weights_pb2
 
     w = weights_pb2.WeightsManifest(run_id="r", version=3, estimator="lstm", format="safetensors",
                                     tensors=[weights_pb2.TensorInfo(name="w", dtype="F32", shape=[2, 3])])
     assert weights_pb2.WeightsManifest.FromString(w.SerializeToString()) == w
-    r = round_pb2.RoundReport(run_id="r", round=2, store_by_origin_round={1: 5, 2: 7},
-                              deletion=round_pb2.RoundDeletion(strategy="random", alpha=0.8, deleted=3))
-    assert dict(round_pb2.RoundReport.FromString(r.SerializeToString()).store_by_origin_round) == {1: 5, 2: 7}

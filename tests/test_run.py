@@ -64,6 +64,17 @@ def test_tiny_run_result_keys_budgets_and_tags(tiny_result) -> None:
     assert r2["deleted_trajectories"] == round(0.2 * r2["store_trajectories"])
 
 
+def test_placement_names_every_rollout_actor_with_its_node(ray_cluster, tiny_result) -> None:
+    """result.json's placement: {rollout actor: Ray node id}; this cluster is one machine, one node."""
+    import ray
+
+    out, res = tiny_result
+    assert json.loads((out / "result.json").read_text())["placement"] == res["placement"]
+    assert sorted(res["placement"]) == [f"rollout-{a}" for a in range(res["config"]["actors"])]
+    alive = {n["NodeID"] for n in ray.nodes() if n["Alive"]}
+    assert len(alive) == 1 and set(res["placement"].values()) == alive, (res["placement"], alive)
+
+
 def test_same_seed_reproduces_the_figures(ray_cluster, tiny_result, tmp_path) -> None:
     _, first = tiny_result
     again = Run(_tiny(), tmp_path).execute()

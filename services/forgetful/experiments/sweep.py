@@ -49,13 +49,15 @@ import re
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from ..errors import ForgetfulError
 from ..runtime.config import RunConfig
+from ..runtime.reports import RESULT_FILE
+from ..runtime.services import ServiceOptions, Services
+from ..runtime.state import STATE_FILE, RunState
 
 #: Top-level keys of a sweep file.
 SWEEP_KEYS = ("name", "parallel", "settings", "grid")
@@ -64,8 +66,6 @@ MANAGED = ("redis", "ray_address", "metrics_port", "run_id", "extra", "policy_di
 #: Settings a sweep changes from RunConfig's defaults (unless the file sets them).
 SWEEP_DEFAULTS = {"actors": 1}
 
-RESULT_FILE = "result.json"
-STATE_FILE = "state.json"
 CONFIG_FILE = "config.json"
 LOG_FILE = "run.log"
 
@@ -310,14 +310,6 @@ def _error_line(path: Path) -> str:
     return _last_line(path)
 
 
-class _Interrupted(Exception):
-    pass
-
-
-def _raise_interrupt(signum, frame):
-    raise _Interrupted(signal.Signals(signum).name)
-
-
 class Sweep:
     """Executes a :class:`SweepSpec` into ``options.out``; see the module docstring for the invariants."""
 
@@ -330,85 +322,8 @@ class Sweep:
         self.runs = [RunStatus(cfg, self.opt.out / "runs" / cfg.run_id) for cfg in spec.runs]
         par = self.opt.parallel or spec.parallel or max(1, (os.cpu_count() or 2) // 2)
         self.parallel = max(1, par)
-        self._redis = None
         self._redis_url = self.opt.redis
         self._ray_address = self.opt.ray_address
-        self._owns_ray = False
-        self._ray_tmp: str | None = None
-
-    # -- services --------------------------------------------------------------------------------
-    def _start_redis(self) -> None:
-        if self._redis_url:
-            from ..store import connect
-
-            client, _ = connect(self._redis_url)  # checks reachability and the eviction policy now
-            client.close()
-            return
-        from ..store import EmbeddedRedis
-
-        rdir = self.opt.out / "redis"
-        rdir.mkdir(parents=True, exist_ok=True)
-        info = rdir / "server.json"
-        if info.exists():  # a server left running by a sweep that was killed: shut it down (AOF synced)
-            self._shutdown_orphan(info, rdir)
-        # The server's own --dir comes last on its command line, so the AOF lives in DIR/redis and a
-        # restarted sweep reloads it (the runs that were interrupted need their data back).
-        self._redis = EmbeddedRedis(appendonly=True, appendfsync="everysec", tcp=True,
-                                    extra_args=("--dir", str(rdir)))
-        self._redis_url = self._redis.url
-        pid = getattr(getattr(self._redis, "_proc", None), "pid", None)
-        info.write_text(json.dumps({"pid": pid, "url": self._redis_url}))
-
-    @staticmethod
-    def _shutdown_orphan(info: Path, rdir: Path) -> None:
-        """Stop the server ``info`` names if it is still up and really serves ``rdir`` (redis-server
-        rewrites its process title, so the check asks the server for its ``dir``)."""
-        import redis
-
-        try:
-            url = json.loads(info.read_text())["url"]
-            c = redis.Redis.from_url(url, socket_connect_timeout=2, socket_timeout=5)
-            if Path(c.config_get("dir").get("dir", "")).resolve() == rdir.resolve():
-                try:
-                    c.shutdown()
-                except redis.ConnectionError:
-                    pass  # the server closes the connection as it exits
-                time.sleep(0.5)
-        except (OSError, ValueError, KeyError, redis.RedisError):
-            pass
-
-    def _start_ray(self) -> None:
-        if self._ray_address:
-            return
-        import ray
-
-        per_run = max(r.cfg.actors for r in self.runs) + 1  # rollout actors + the learner
-        tmp = os.environ.get("RAY_TMPDIR") or None
-        if tmp is None:  # short path: Ray's socket names must stay under about 100 bytes
-            self._ray_tmp = tmp = tempfile.mkdtemp(prefix="fgray-", dir="/tmp")
-        ray.init(num_cpus=max(os.cpu_count() or 1, self.parallel * per_run), include_dashboard=False,
-                 _temp_dir=tmp, log_to_driver=False, logging_level="WARNING")
-        self._owns_ray = True
-        self._ray_address = ray.get_runtime_context().gcs_address
-
-    def _stop_services(self) -> None:
-        if self._owns_ray:
-            import ray
-
-            ray.shutdown()
-            self._owns_ray = False
-        if self._ray_tmp:
-            import shutil
-
-            shutil.rmtree(self._ray_tmp, ignore_errors=True)
-            self._ray_tmp = None
-        if self._redis is not None:
-            self._redis.stop()
-            self._redis = None
-            try:
-                (self.opt.out / "redis" / "server.json").unlink()
-            except OSError:
-                pass
 
     # -- runs ------------------------------------------------------------------------------------
     def _launch(self, rs: RunStatus) -> None:
@@ -480,8 +395,6 @@ class Sweep:
         return Group(head, t) if counts["running"] else Group(head)
 
     def execute(self) -> SweepSummary:
-        from rich.live import Live
-
         out = self.opt.out
         out.mkdir(parents=True, exist_ok=True)
         lock = open(out / "sweep.lock", "w")
@@ -498,37 +411,26 @@ class Sweep:
                          f"{sum((r.dir / STATE_FILE).exists() for r in pending)} to resume, "
                          f"{self.parallel} at once -> {out}")
         interrupted = False
-        old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGHUP)}
         try:
             if pending:
-                self._start_redis()
-                self._start_ray()
-            # After ray.init, which installs its own (process-ending) SIGTERM handler: a SIGTERM must
-            # reach our cleanup, which stops the runs and shuts Redis down with its AOF synced.
-            for s in old:
-                signal.signal(s, _raise_interrupt)
-            if pending:
-                queue = list(pending)
-                with Live(self._render(), console=self.console, refresh_per_second=2, transient=False) as live:
-                    while queue or any(r.state == "running" for r in self.runs):
-                        for rs in self.runs:
-                            if rs.state == "running" and rs.proc is not None and rs.proc.poll() is not None:
-                                self._finished(rs, rs.proc.returncode)
-                        while queue and sum(r.state == "running" for r in self.runs) < self.parallel:
-                            self._launch(queue.pop(0))
-                        live.update(self._render())
-                        time.sleep(0.5)
-                if not self.console.is_terminal:
-                    self.console.line()
-        except (KeyboardInterrupt, _Interrupted) as e:
+                per_run = max(r.cfg.actors for r in self.runs) + 1  # rollout actors + the learner
+                # The embedded Redis keeps its AOF in DIR/redis, so a restarted sweep reloads it
+                # (the runs that were interrupted need their data back); a given Ray cluster is
+                # joined by the child runs only.
+                opts = ServiceOptions(redis=self.opt.redis, redis_dir=out / "redis",
+                                      ray_address=self.opt.ray_address, ray=not self.opt.ray_address,
+                                      num_cpus=max(os.cpu_count() or 1, self.parallel * per_run))
+                with Services(opts) as svc:
+                    self._redis_url, self._ray_address = svc.redis_url, svc.ray_address
+                    try:
+                        self._run_all(pending)
+                    finally:
+                        self._stop_children()  # before the services they use go
+        except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM/SIGHUP (services.Interrupted)
             interrupted = True
             self.console.log(f"sweep interrupted ({e or 'SIGINT'}): stopping running runs; run the same command "
                              "again to resume")
         finally:
-            for s, h in old.items():
-                signal.signal(s, h)
-            self._stop_children()
-            self._stop_services()
             summary = SweepSummary(total=len(self.runs), done=sum(r.state == "done" for r in self.runs),
                                    skipped=skipped, failed=[r.cfg.run_id for r in self.runs if r.state == "failed"],
                                    interrupted=interrupted)
@@ -540,6 +442,22 @@ class Sweep:
             written = build_report(out)
             self.console.log(f"report: {out / 'tables.md'} and {len(written) - 1} plots")
         return summary
+
+    def _run_all(self, pending: list[RunStatus]) -> None:
+        from rich.live import Live
+
+        queue = list(pending)
+        with Live(self._render(), console=self.console, refresh_per_second=2, transient=False) as live:
+            while queue or any(r.state == "running" for r in self.runs):
+                for rs in self.runs:
+                    if rs.state == "running" and rs.proc is not None and rs.proc.poll() is not None:
+                        self._finished(rs, rs.proc.returncode)
+                while queue and sum(r.state == "running" for r in self.runs) < self.parallel:
+                    self._launch(queue.pop(0))
+                live.update(self._render())
+                time.sleep(0.5)
+        if not self.console.is_terminal:
+            self.console.line()
 
     def _stop_children(self) -> None:
         live = [r for r in self.runs if r.state == "running" and r.proc is not None]
@@ -600,9 +518,7 @@ def run_child(run_dir: Path, redis_url: str, ray_address: str) -> dict:
         store = TrajectoryStore(client, cfg.run_id)
         latest = WeightsTable(store).latest_version()
         state_p = run_dir / STATE_FILE
-        completed = []
-        if state_p.exists():
-            completed = json.loads(state_p.read_text()).get("completed_rounds", [])
+        completed = RunState.load(run_dir).completed_rounds if RunState.exists(run_dir) else []
         if completed and latest >= max(completed):
             print(f"resuming after round {max(completed)} (weights version {latest} in the store)", flush=True)
             return Run.resume(run_dir, {"redis": redis_url, "ray_address": ray_address}, _say).execute()

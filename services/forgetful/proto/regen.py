@@ -13,7 +13,7 @@ from ..errors import ForgetfulError
 
 #: The .proto files that have generated modules here; each is self-contained (no imports), so the
 #: generated modules need no import-path rewriting inside the package.
-PROTO_FILES = ("trajectory.proto", "weights.proto", "round.proto")
+PROTO_FILES = ("trajectory.proto", "weights.proto")
 
 HERE = Path(__file__).resolve().parent
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 from pathlib import Path
 from typing import Optional
 
@@ -88,9 +87,9 @@ def run_cmd(
                         redis=redis,
                         ray_address=ray_address, metrics_port=metrics_port, run_id=run_id)
         job = Run(cfg.validated(), out, progress)
-    # SIGTERM (docker stop, kill, a scheduler) stops the run like Ctrl-C: the current phase is
-    # abandoned, actors and the local cluster are shut down, state.json keeps the completed rounds.
-    previous = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    # SIGTERM or SIGHUP (docker stop, kill, a scheduler) stops the run like Ctrl-C (runtime/services.py):
+    # the current phase is abandoned, actors and the local cluster are shut down, state.json keeps
+    # the completed rounds.
     try:
         res = job.execute()
     except KeyboardInterrupt:
@@ -99,8 +98,6 @@ def run_cmd(
                    f"{job.out}" + ("" if job.cfg.redis or os.environ.get("FORGETFUL_REDIS_URL") else
                                    " --redis URL (this run's embedded Redis is gone: rerun it)"), err=True)
         raise typer.Exit(130) from None
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     gap, base = res["robustness_gap"], res["baseline"]["robustness_gap"]
     mg, bmg = res["mean_gap"], res["baseline"]["mean_gap"]
     typer.echo(f"robustness gap {gap['mean']:.3f} ± {gap['std']:.3f} (default-context baseline "
@@ -160,10 +157,6 @@ def _alpha_set(text: str) -> tuple[float, ...] | None:
         except ValueError:
             raise ForgetfulError(f"--alpha-set {text!r}: {part.strip()!r} is not a number") from None
     return tuple(out)
-
-
-def _sigterm_as_interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
 
 
 def _completed_rounds(out: Path) -> int:

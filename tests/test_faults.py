@@ -24,6 +24,7 @@ from faultkit import RUN_ID, arm, check_store_consistent, fired, tiny, tiny_cli_
 from forgetful.errors import ForgetfulError
 from forgetful.estimator.table import WeightsTable
 from forgetful.estimator.weights import parse_manifest
+from forgetful.runtime.config import DeployConfig
 from forgetful.runtime.coordinator import Run
 from forgetful.store import EmbeddedRedis, TrajectoryStore
 
@@ -35,7 +36,7 @@ def baseline(ray_cluster, tmp_path_factory):
     """The uninterrupted run (its own Redis, kept for the comparisons)."""
     server = EmbeddedRedis(tcp=True)
     out = tmp_path_factory.mktemp("baseline")
-    res = Run(tiny(redis=server.url), out).execute()
+    res = Run(tiny(), out, deploy=DeployConfig(redis=server.url)).execute()
     client = server.client()
     store = TrajectoryStore(client, RUN_ID)
     snap = {"ids": store.ids(), "by_round": store.count_by_round()}
@@ -90,7 +91,7 @@ def test_rollout_actor_killed_mid_collect(ray_cluster, fault_dir, baseline, serv
     trajectories and before it reported them: Ray restarts it, the retried call writes the same ids
     again, and the run ends as the uninterrupted one (no id twice, no step more)."""
     arm(fault_dir, "written", 2)
-    Run(tiny(redis=server.url), tmp_path).execute()
+    Run(tiny(), tmp_path, deploy=DeployConfig(redis=server.url)).execute()
     _killed(fault_dir, "written", 2)
     on_disk = json.loads((tmp_path / "result.json").read_text())
     r2 = on_disk["rounds"][1]
@@ -107,7 +108,7 @@ def test_learner_killed_mid_training(ray_cluster, fault_dir, baseline, server, t
     """The learner SIGKILLs itself inside its round-2 train call, after reading its training set
     and before training or publishing anything."""
     arm(fault_dir, "train", 2)
-    res = Run(tiny(redis=server.url), tmp_path).execute()
+    res = Run(tiny(), tmp_path, deploy=DeployConfig(redis=server.url)).execute()
     _killed(fault_dir, "train", 2)
     r2 = res["rounds"][1]
     assert r2["faults"]["restarted_actors"] + r2["faults"]["replaced_actors"] >= 1, r2["faults"]
@@ -146,7 +147,7 @@ def test_redis_killed_and_restarted_mid_collect(ray_cluster, fault_dir, baseline
     t.start()
     caplog.set_level("WARNING")
     try:
-        res = Run(tiny(redis=server.url), tmp_path).execute()
+        res = Run(tiny(), tmp_path, deploy=DeployConfig(redis=server.url)).execute()
     finally:
         over.set()
     t.join(30)
@@ -173,7 +174,8 @@ def test_store_full_stops_cleanly_and_evicts_nothing(ray_cluster, redis_factory,
     used = int(c.info("memory")["used_memory"])
     c.config_set("maxmemory", used + 400_000)
     with pytest.raises(ForgetfulError) as ei:
-        Run(tiny(redis=s.url, samples_per_round=2000, rounds=6, actors=1, envs_per_actor=4), tmp_path).execute()
+        Run(tiny(samples_per_round=2000, rounds=6, actors=1, envs_per_actor=4), tmp_path,
+            deploy=DeployConfig(redis=s.url)).execute()
     msg = str(ei.value)
     assert "\n" not in msg and "maxmemory" in msg and "full" in msg, msg
     assert c.info("stats")["evicted_keys"] == 0
@@ -217,7 +219,7 @@ def test_driver_killed_then_resume_matches_uninterrupted(ray_cluster, baseline, 
     ray_tmp = Path("/tmp") / f"fgray-{os.getpid()}-{time.monotonic_ns() % 10**6}"  # short: socket paths
     env = {**os.environ, "RAY_TMPDIR": str(ray_tmp), "OMP_NUM_THREADS": "1"}
     env.pop("RAY_ADDRESS", None)
-    cfg = tiny(redis=server.url)
+    cfg = tiny()
     cmd = [sys.executable, "-m", "forgetful.cli", "run", "--out", str(out), "--redis", server.url, "--quiet",
            *tiny_cli_args(cfg)]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)

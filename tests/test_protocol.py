@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from forgetful.runtime.config import RunConfig
+from forgetful.runtime.config import DeployConfig, RunConfig
 from forgetful.runtime.coordinator import Run
 
 
@@ -40,7 +40,7 @@ def fixed_pair(ray_cluster, redis_server, tmp_path_factory):
     _, url = redis_server
     out = tmp_path_factory.mktemp("fixed")
     a = Run(_cfg(alpha=0.5), out / "a0.5").execute()
-    b = Run(_cfg(alpha=1.0, redis=url), out / "a1").execute()
+    b = Run(_cfg(alpha=1.0), out / "a1", deploy=DeployConfig(redis=url)).execute()
     return a, b
 
 

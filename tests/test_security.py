@@ -98,6 +98,7 @@ def tls_server(tmp_path_factory):
 @pytest.fixture(scope="module")
 def hostile_run(tls_server, ray_cluster, tmp_path_factory):
     """A tiny run over rediss:// as the ACL user, with hostile values planted in round 1."""
+    from forgetful.runtime.config import DeployConfig
     from forgetful.runtime.coordinator import Run
 
     marker = tmp_path_factory.mktemp("marker") / "pwned"
@@ -120,7 +121,7 @@ def hostile_run(tls_server, ray_cluster, tmp_path_factory):
                 put_raw(store, tid, raw)
                 planted[tid] = raw[:8].hex()
 
-    res = Run(tiny(redis=tls_server["url"], run_id=RUN), out, progress).execute()
+    res = Run(tiny(run_id=RUN), out, progress, DeployConfig(redis=tls_server["url"])).execute()
     yield {"res": res, "out": out, "marker": marker, "planted": planted, "store": store, "client": client}
     client.close()
 
@@ -268,7 +269,7 @@ def test_local_cluster_has_no_dashboard_web_ui() -> None:
     driver-kill test in test_faults.py also checks the running processes)."""
     import inspect
 
-    from forgetful.runtime import coordinator
+    from forgetful.runtime import services
 
-    src = inspect.getsource(coordinator._ray_init)
+    src = inspect.getsource(services.start_ray)
     assert "include_dashboard=False" in src

@@ -192,3 +192,67 @@ def test_estimate_prints_a_time_per_phase_and_runs_nothing(tmp_path) -> None:
     finally:
         client.close()
         emb.stop()
+
+
+# -- one RunState: a run's state.json resumes in a sweep's child run, and the other way round ----
+
+def _stop_at_round_2(msg: str) -> None:
+    """A progress hook: the run is interrupted (like Ctrl-C) as it starts round 2, round 1 saved."""
+    if msg.startswith("round 2/"):
+        raise KeyboardInterrupt
+
+
+def _cross_cfg(run_id: str):
+    from forgetful.runtime.config import RunConfig
+
+    env, feats, pol = _policy()
+    return RunConfig(env=env, features=tuple(feats.split(",")), policy=str(pol), rounds=2, samples_per_round=1000,
+                     actors=1, envs_per_actor=4, eval_contexts_per_set=2, train_steps=20, run_id=run_id).validated()
+
+
+def _write_child_config(run_dir: Path, cfg) -> None:
+    """What a sweep writes into a run's folder before it launches the child (``Sweep._launch``)."""
+    from forgetful.experiments.sweep import CONFIG_FILE
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / CONFIG_FILE).write_text(json.dumps(cfg.to_dict(), indent=1))
+
+
+def test_state_of_run_resumes_in_sweep_and_of_sweep_in_run(ray_cluster, redis_factory, tmp_path, monkeypatch,
+                                                            capsys) -> None:
+    import ray
+
+    from forgetful.experiments import sweep
+    from forgetful.runtime.config import DeployConfig
+    from forgetful.runtime.coordinator import Run
+    from forgetful.runtime.state import RunState
+
+    server = redis_factory(appendonly=True, appendfsync="always")
+    address = ray.get_runtime_context().gcs_address
+
+    # 1) `forgetful run` (the same Run) stops after round 1; the sweep's child run resumes it.
+    cfg = _cross_cfg("cross-run")
+    d1 = tmp_path / "from-run"
+    with pytest.raises(KeyboardInterrupt):
+        Run(cfg, d1, _stop_at_round_2, DeployConfig(redis=server.url)).execute()
+    saved = RunState.load(d1)
+    assert saved.completed_rounds == [1] and not (d1 / "result.json").exists()
+    _write_child_config(d1, cfg)
+    res = sweep.run_child(d1, DeployConfig(redis=server.url, ray_address=address))
+    assert "resuming after round 1" in capsys.readouterr().out
+    assert [r["round"] for r in res["rounds"]] == [1, 2]
+    assert res["rounds"][0] == saved.rounds[0].to_dict() | {"deployment_loss": res["rounds"][0]["deployment_loss"]}
+
+    # 2) a sweep's child run stops after round 1; `forgetful run --resume` (Run.resume) finishes it.
+    cfg = _cross_cfg("cross-sweep")
+    d2 = tmp_path / "from-sweep"
+    _write_child_config(d2, cfg)
+    monkeypatch.setattr(sweep, "_say", _stop_at_round_2)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_child(d2, DeployConfig(redis=server.url, ray_address=address))
+    monkeypatch.undo()
+    saved = RunState.load(d2)
+    assert saved.completed_rounds == [1] and not (d2 / "result.json").exists()
+    res = Run.resume(d2, DeployConfig(redis=server.url)).execute()
+    assert [r["round"] for r in res["rounds"]] == [1, 2] and res["run_id"] == "cross-sweep"
+    assert res["rounds"][0]["train_loss"] == saved.rounds[0].train_loss

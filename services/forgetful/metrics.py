@@ -13,9 +13,10 @@ Invariants:
   ``forgetful_round`` and ``forgetful_weights_version`` at zero (nothing collected, no weights yet).
   Gauges whose value is not measured yet (losses, throughputs, robustness gap) read NaN rather
   than zero: a zero loss or a zero gap would be a false claim, NaN is "no value" to Grafana.
-* Only the coordinator records. Actors (rollout workers, the learner) return their counts and
-  timings with their results and the coordinator calls these methods, so a single process owns the
-  endpoint and every figure is attributed to the round the coordinator is in (see docs/deploy.md).
+* Only the run's driver records (``runtime/round_loop.py``; ``runtime/services.py`` serves the
+  endpoint). Actors (rollout workers, the learner) return their counts and timings with their
+  results and the round loop calls these methods, so a single process owns the endpoint and every
+  figure is attributed to the round the driver is in (see docs/deploy.md).
 """
 
 from __future__ import annotations

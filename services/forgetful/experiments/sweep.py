@@ -16,7 +16,8 @@ A sweep file has four top-level keys (any other is refused)::
         seed: [0, 1, 2]
 
 Every key of ``settings`` and of a block is a :class:`~forgetful.runtime.config.RunConfig` field
-(``redis``, ``ray_address``, ``metrics_port``, ``run_id`` and ``policy_digest`` are the sweep's to set); a block value
+(``run_id`` and ``policy_digest`` are the sweep's to set, and where the runs run is its
+``--redis`` and ``--ray-address``); a block value
 that is a list is an axis, a scalar is one value, and a block overrides ``settings``. Runs are the
 union of the blocks' products, deduplicated by run id. Sweeps default to ``actors: 1`` so that
 several runs fit on a few cores.
@@ -24,9 +25,10 @@ several runs fit on a few cores.
 How runs execute (and why): each run is a separate ``python -m forgetful.experiments.sweep child``
 process, a Ray *driver* that joins the sweep's cluster (its rollout and learner actors run there) and
 the sweep's Redis. A run that crashes, leaks memory or is killed cannot take the sweep or other runs
-with it, its log is its own file, and resuming it is exactly ``Run.resume``. Nesting the coordinator
-inside a Ray task would save a process start per run but would put a long-lived driver inside a
-worker slot and couple failures. Children die with the sweep (``PR_SET_PDEATHSIG``).
+with it, its log is its own file, and resuming it is exactly ``forgetful run --resume``
+(``Run.resume``, one ``RunState``). Nesting the coordinator inside a Ray task would save a process
+start per run but would put a long-lived driver inside a worker slot and couple failures. Children
+die with the sweep (``PR_SET_PDEATHSIG``).
 
 Invariants:
   * the folder of a run is ``DIR/runs/<run_id>/``; ``result.json`` there means finished, and a
@@ -39,7 +41,6 @@ Invariants:
 
 from __future__ import annotations
 
-import argparse
 import ctypes
 import fcntl
 import itertools
@@ -53,16 +54,20 @@ import time
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
+import typer
+
 from ..errors import ForgetfulError
-from ..runtime.config import RunConfig
+from ..runtime.config import DeployConfig, RunConfig
+from ..runtime.options import command
 from ..runtime.reports import RESULT_FILE
 from ..runtime.services import ServiceOptions, Services
 from ..runtime.state import STATE_FILE, RunState
 
 #: Top-level keys of a sweep file.
 SWEEP_KEYS = ("name", "parallel", "settings", "grid")
-#: RunConfig fields the sweep itself sets for every run.
-MANAGED = ("redis", "ray_address", "metrics_port", "run_id", "extra", "policy_digest")
+#: RunConfig fields the sweep itself sets for every run (where runs run, DeployConfig, is the
+#: sweep's too: its --redis and --ray-address).
+MANAGED = ("run_id", "policy_digest")
 #: Settings a sweep changes from RunConfig's defaults (unless the file sets them).
 SWEEP_DEFAULTS = {"actors": 1}
 
@@ -499,64 +504,77 @@ def _die_with_parent(parent: int) -> None:
         sys.exit(143)
 
 
-def run_child(run_dir: Path, redis_url: str, ray_address: str) -> dict:
-    """Run (or resume) the run whose ``config.json`` is in ``run_dir``; returns its result.
+def run_child(run_dir: Path, deploy: DeployConfig) -> dict:
+    """Run (or resume) the run whose ``config.json`` is in ``run_dir`` on the sweep's Redis and
+    Ray cluster (``deploy.redis``, ``deploy.ray_address``); returns its result.
 
     Resume needs the run's data in Redis: when ``state.json`` lists completed rounds but the store
     has lost the weights of the last one (a Redis that was wiped), the run starts over, and says so.
     A run that died before completing its first round left partial data: that is dropped first.
     """
     from ..estimator.table import WeightsTable
+    from ..runtime.config import split_saved
     from ..runtime.coordinator import Run
     from ..store import TrajectoryStore, connect
 
     run_dir = Path(run_dir)
-    cfg = RunConfig.from_dict(json.loads((run_dir / CONFIG_FILE).read_text()))
-    cfg = replace(cfg, redis=redis_url, ray_address=ray_address)
-    client, _ = connect(redis_url)
+    cfg, _ = split_saved(json.loads((run_dir / CONFIG_FILE).read_text()))
+    client, _ = connect(deploy.redis)
     try:
         store = TrajectoryStore(client, cfg.run_id)
         latest = WeightsTable(store).latest_version()
-        state_p = run_dir / STATE_FILE
         completed = RunState.load(run_dir).completed_rounds if RunState.exists(run_dir) else []
         if completed and latest >= max(completed):
             print(f"resuming after round {max(completed)} (weights version {latest} in the store)", flush=True)
-            return Run.resume(run_dir, {"redis": redis_url, "ray_address": ray_address}, _say).execute()
+            return Run.resume(run_dir, deploy, _say).execute()
         if completed:
             print(f"state.json lists rounds {completed} but the store has weights version {latest}: "
                   "its data is gone, starting over", flush=True)
         removed = store.drop()
         if removed:
             print(f"dropped {removed} keys left by an earlier attempt of {cfg.run_id}", flush=True)
-        if state_p.exists():
-            state_p.unlink()
+        (run_dir / STATE_FILE).unlink(missing_ok=True)
     finally:
         client.close()
-    return Run(cfg, run_dir, _say).execute()
+    return Run(cfg, run_dir, _say, deploy).execute()
 
 
 def _say(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def _main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m forgetful.experiments.sweep")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    c = sub.add_parser("child", help="(internal) run one run of a sweep")
-    c.add_argument("run_dir", type=Path)
-    c.add_argument("--redis", required=True)
-    c.add_argument("--ray-address", required=True)
-    c.add_argument("--parent-pid", type=int, default=0)
-    a = ap.parse_args(argv)
-    _die_with_parent(a.parent_pid)
+_child_app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,
+                         help="(internal) the child processes of forgetful sweep")
+
+
+@_child_app.callback()
+def _child_root() -> None:
+    """(internal) the child processes of forgetful sweep."""
+
+
+def _child_extra() -> list:
+    import inspect
+
+    kw = inspect.Parameter.KEYWORD_ONLY
+    return [inspect.Parameter("run_dir", kw, annotation=Path,
+                              default=typer.Argument(..., help="The run's folder (its config.json).")),
+            inspect.Parameter("parent_pid", kw, annotation=int,
+                              default=typer.Option(0, help="The sweep's pid (this process dies with it)."))]
+
+
+@_child_app.command("child")
+@command(DeployConfig, extra=_child_extra())
+def _child(configs: dict, run_dir: Path, parent_pid: int) -> None:
+    """Run one run of a sweep (where it runs: the DeployConfig options; the sweep gives --redis and
+    --ray-address, the rest come from the user's FORGETFUL_* variables)."""
+    _die_with_parent(parent_pid)
     try:
-        res = run_child(a.run_dir, a.redis, a.ray_address)
+        res = run_child(run_dir, configs["DeployConfig"])
     except ForgetfulError as e:
         print(f"error: {e}", flush=True)
-        return 2
+        raise typer.Exit(2) from None
     print(f"[{time.strftime('%H:%M:%S')}] finished: robustness gap {res['robustness_gap']['mean']:.3f}", flush=True)
-    return 0
 
 
 if __name__ == "__main__":
-    sys.exit(_main())
+    _child_app(prog_name="python -m forgetful.experiments.sweep")

@@ -1,4 +1,10 @@
-"""The configuration of one run (every setting, defaults filled in; written into result.json)."""
+"""What a run is (:class:`RunConfig`, its identity) and where it runs (:class:`DeployConfig`).
+
+Both are documented dataclasses: the ``forgetful run`` flags, their defaults and their help are
+generated from them (``runtime/options.py``), and both are written into state.json and
+result.json (``config``; a Redis password masked). Only :class:`RunConfig` decides the run's data
+and its derived run id.
+"""
 
 from __future__ import annotations
 
@@ -51,9 +57,6 @@ class RunConfig:
             scores its deployment loss (never stored or trained on).
         policy_digest: digest of the policy artifact's manifest and weights, part of the run's
             identity (filled in by :meth:`validated`; a resumed run whose policy changed is refused).
-        redis: Redis URL; empty means an embedded private server.
-        ray_address: Ray cluster address; empty means a local cluster.
-        metrics_port: port of the Prometheus endpoint; -1 means none, 0 a free port.
         run_id: store namespace; empty means derived from the settings (stable across resumes).
     """
 
@@ -71,18 +74,14 @@ class RunConfig:
     envs_per_actor: int = 32
     history: int = 4
     eval_episodes: int = 10
-    eval_contexts_per_set: int = 0
+    eval_contexts_per_set: int = field(default=0, metadata={"flag": "eval-contexts"})
     eval_seed: int = 0
     train_protocol: str = "fixed-steps"
     train_steps: int | None = None
     max_epochs: int = 0
     deployment_steps: int = 2000
-    policy_digest: str = ""
-    redis: str = ""
-    ray_address: str = ""
-    metrics_port: int = -1
+    policy_digest: str = field(default="", metadata={"cli": False})
     run_id: str = ""
-    extra: dict = field(default_factory=dict, compare=False)
 
     def validated(self) -> "RunConfig":
         spec = get_spec(self.env)
@@ -140,9 +139,9 @@ class RunConfig:
                               self.alpha_set if self.deletion == "adaptive" else None)
 
     def identity(self) -> dict:
-        """The settings that decide the run's data (not where it runs)."""
+        """The settings that decide the run's data (not the policy's folder, not the run id)."""
         d = asdict(self)
-        for k in ("redis", "ray_address", "metrics_port", "run_id", "extra", "policy"):
+        for k in ("run_id", "policy"):
             d.pop(k)
         d["features"] = list(self.features)
         return d
@@ -156,7 +155,6 @@ class RunConfig:
         d = asdict(self)
         d["features"] = list(self.features)
         d["alpha_set"] = list(self.alpha_set) if self.alpha_set else None
-        d.pop("extra")
         return d
 
     @classmethod
@@ -171,6 +169,75 @@ class RunConfig:
         if d.get("alpha_set"):
             d["alpha_set"] = tuple(d["alpha_set"])
         return cls(**d)
+
+
+@dataclass(frozen=True)
+class DeployConfig:
+    """Where a run runs (none of it changes the run's data or its run id).
+
+    Attributes:
+        redis: Redis URL (redis://, rediss:// or unix://); empty: $FORGETFUL_REDIS_URL, else an
+            embedded private server.
+        ray_address: Ray cluster to join; empty: $RAY_ADDRESS, else a private local cluster.
+        metrics_port: port of the Prometheus metrics endpoint; -1: none, 0: any free port.
+        appendfsync: AOF fsync of the embedded Redis: always (no acknowledged write lost on a
+            crash), everysec (up to about 1 s; the default when empty) or no; with --redis, the
+            server must already use it.
+        redis_wait_s: how long, in all, a phase waits for an unreachable Redis to come back
+            before the run stops (each check is logged).
+    """
+
+    redis: str = ""
+    ray_address: str = ""
+    metrics_port: int = -1
+    appendfsync: str = field(default="", metadata={"envvar": "FORGETFUL_REDIS_APPENDFSYNC"})
+    redis_wait_s: float = field(default=120.0, metadata={"envvar": "FORGETFUL_REDIS_WAIT_S"})
+
+    #: The fields written into state.json's and result.json's ``config`` (the others are not
+    #: saved: a resume takes them from its own command line).
+    SAVED = ("redis", "ray_address", "metrics_port")
+
+    def validated(self) -> "DeployConfig":
+        from ..store.server import APPENDFSYNC_CHOICES
+
+        if self.appendfsync and self.appendfsync not in APPENDFSYNC_CHOICES:
+            raise ForgetfulError(f"--appendfsync {self.appendfsync!r} is not one of {', '.join(APPENDFSYNC_CHOICES)}")
+        if not isinstance(self.metrics_port, int) or not -1 <= self.metrics_port <= 65535:
+            raise ForgetfulError(f"metrics-port={self.metrics_port!r} must be -1 (none), 0 (any) or a port number")
+        if not isinstance(self.redis_wait_s, (int, float)) or not math.isfinite(self.redis_wait_s) \
+                or self.redis_wait_s < 0:
+            raise ForgetfulError(f"redis-wait-s={self.redis_wait_s!r} must be a non-negative number of seconds")
+        return self
+
+    def over(self, saved: dict) -> "DeployConfig":
+        """These settings where they differ from the defaults, else those ``saved`` (a resume)."""
+        base = DeployConfig()
+        return replace(self, **{k: saved[k] for k in self.SAVED
+                                if k in saved and getattr(self, k) == getattr(base, k)})
+
+
+def public_config(cfg: RunConfig, deploy: DeployConfig) -> dict:
+    """``config`` of state.json and result.json: the run's settings and where it ran (its Redis
+    URL with any password masked: files on disk get copied around; secrets belong in the
+    environment)."""
+    from ..store import redact_url
+
+    d = cfg.to_dict()
+    run_id = d.pop("run_id")
+    d.update({k: getattr(deploy, k) for k in DeployConfig.SAVED})
+    if d["redis"]:
+        d["redis"] = redact_url(d["redis"])
+    d["run_id"] = run_id
+    return d
+
+
+def split_saved(d: dict) -> tuple[RunConfig, dict]:
+    """A saved ``config`` (state.json, a sweep's config.json) as its RunConfig and the
+    where-it-ran part (``DeployConfig.SAVED`` keys)."""
+    d = dict(d)
+    where = {k: d.pop(k) for k in DeployConfig.SAVED if k in d}
+    d.pop("extra", None)  # written by versions that had it (never read)
+    return RunConfig.from_dict(d), where
 
 
 def policy_digest(folder: Path) -> str:

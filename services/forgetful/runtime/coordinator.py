@@ -22,24 +22,16 @@ from pathlib import Path
 from typing import Callable
 
 from ..errors import ForgetfulError
-from .config import RunConfig
+from .config import DeployConfig, RunConfig, public_config
 from .faults import Actors, FaultGuard, FaultPolicy
 from .reports import RESULT_FILE, RunResult, package_versions
 from .round_loop import RoundLoop, evaluate_final, remote_j_pi
 from .services import ServiceOptions, Services
-from .services import start_ray as _ray_init  # noqa: F401 - tests/test_security.py reads its source
-from .state import STATE_FILE, RunState, public_config
-
-#: Environment variable (user-set, documented in docs/reliability.md): appendfsync of the embedded
-#: Redis, or the one a given server must run with (``always``: no acknowledged write is ever lost;
-#: ``everysec``, the default: up to about one second of writes on a crash; ``no``).
-APPENDFSYNC_ENV = "FORGETFUL_REDIS_APPENDFSYNC"
-#: Environment variable (user-set): how long (seconds) a phase waits in all for an unreachable
-#: Redis to come back before the run stops (default 120); each attempt is logged.
-REDIS_WAIT_ENV = "FORGETFUL_REDIS_WAIT_S"
+from .state import STATE_FILE, RunState
 
 
 def resolve_policy_dir(cfg: RunConfig) -> Path:
+    """The run's policy artifact folder, refused when it was trained for another env or features."""
     from ..policy import read_manifest
 
     d = cfg.policy_dir()
@@ -51,25 +43,32 @@ def resolve_policy_dir(cfg: RunConfig) -> Path:
 
 
 class Run:
-    """One run, start to finish (or from where a previous attempt stopped)."""
+    """One run, start to finish (or from where a previous attempt stopped).
+
+    ``cfg`` is what the run is, ``deploy`` where it runs (default: an embedded Redis, a local Ray
+    cluster, no metrics endpoint), ``state`` a resumed run's progress (:meth:`resume`).
+    """
 
     def __init__(self, cfg: RunConfig, out: Path, progress: Callable[[str], None] | None = None,
-                 state: RunState | None = None):
+                 deploy: DeployConfig | None = None, state: RunState | None = None):
         self.cfg = cfg.validated()
+        self.deploy = (deploy or DeployConfig()).validated()
         self.out = Path(out)
         self.progress = progress or (lambda msg: None)
-        self.state = state or RunState(config=public_config(self.cfg))
-        self.state.config = public_config(self.cfg)
-        self.faults = FaultPolicy(redis_wait_s=float(os.environ.get(REDIS_WAIT_ENV, "120")))
+        self.state = state or RunState(config={})
+        self.state.config = public_config(self.cfg, self.deploy)
+        self.faults = FaultPolicy(redis_wait_s=float(self.deploy.redis_wait_s))
 
     @classmethod
-    def resume(cls, out: Path, overrides: dict | None = None, progress=None) -> "Run":
+    def resume(cls, out: Path, deploy: DeployConfig | None = None, progress=None) -> "Run":
+        """The run whose state.json is in ``out``, to continue; ``deploy``'s settings (where they
+        are not the defaults) replace the saved ones."""
         state = RunState.load(out)
-        cfg = state.resume_config(out, overrides)
+        cfg, where = state.resume_config(out, deploy)
         # The store may hold part of a round the previous attempt did not finish: that is expected
         # (collection is deterministic and writes are idempotent), not a clash with another run.
         state.resumed_from_store = True
-        return cls(cfg, out, progress, state)
+        return cls(cfg, out, progress, where, state)
 
     def execute(self) -> dict:
         from ..estimator.table import WeightsTable
@@ -86,9 +85,9 @@ class Run:
         train_ctx = policy.train_contexts().values
         t_start = time.perf_counter()
         metrics = RunMetrics(cfg.run_id, cfg.env, cfg.estimator, cfg.deletion)
-        opts = ServiceOptions(redis=cfg.redis, appendfsync=os.environ.get(APPENDFSYNC_ENV, ""),
-                              ray_address=cfg.ray_address, num_cpus=max(os.cpu_count() or 1, cfg.actors + 1),
-                              metrics_port=cfg.metrics_port)
+        dep = self.deploy
+        opts = ServiceOptions(redis=dep.redis, appendfsync=dep.appendfsync, ray_address=dep.ray_address,
+                              num_cpus=max(os.cpu_count() or 1, cfg.actors + 1), metrics_port=dep.metrics_port)
         with Services(opts, metrics) as svc:
             store = TrajectoryStore(svc.client, cfg.run_id, seed=cfg.seed)
             state.store_durability = svc.durability
@@ -142,6 +141,7 @@ class Run:
                                                           deletion=cfg.deletion_value, train=tcfg), ident, redis_url)
 
             actors = Actors(new_worker, new_learner, cfg.actors)
+            svc.callback(actors.kill)  # on every exit: a joined cluster keeps no actor of this run
             guard = FaultGuard(self.faults, actors, redis_url, self.out)
             guard.call(0, "start", lambda: ray.get([w.ready.remote() for w in actors.workers]))  # not collection time
             # where each rollout actor runs (Ray node ids; on one machine all the same)
@@ -166,10 +166,9 @@ class Run:
             metrics.robustness_gap(evaluation["robustness_gap"]["mean"],
                                    evaluation["baseline"]["robustness_gap"]["mean"])
             metrics.run_finished()
-            actors.kill()
 
         result = RunResult(
-            config=public_config(cfg), run_id=cfg.run_id,
+            config=public_config(cfg, self.deploy), run_id=cfg.run_id,
             policy={"dir": str(policy_dir), "algo": policy.manifest.get("algorithm"), "digest": cfg.policy_digest},
             evaluation=evaluation, rounds=tuple(sorted(state.rounds, key=lambda e: e.round)),
             deployment_seconds=state.deployment["seconds"], evaluate_seconds=evaluate_s,

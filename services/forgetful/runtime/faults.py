@@ -131,7 +131,10 @@ class Actors:
         import ray
 
         for h in (*self.workers, self.learner):
-            ray.kill(h)
+            try:
+                ray.kill(h)
+            except Exception as e:  # noqa: BLE001 - on the way out (the cluster may be gone): say so, go on
+                log.warning("could not stop actor %s: %s", h, one_line(e))
 
 
 class FaultGuard:

@@ -139,6 +139,10 @@ class Services:
     def __exit__(self, *exc) -> None:
         self._stack.close()
 
+    def callback(self, fn, *args) -> None:
+        """Call ``fn(*args)`` on leaving, before the services go (the last registered first)."""
+        self._stack.callback(fn, *args)
+
     # -- Redis -----------------------------------------------------------------------------------
     def _redis(self) -> None:
         from ..store import connect

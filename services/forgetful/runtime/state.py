@@ -14,21 +14,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import ForgetfulError
-from .config import RunConfig
+from .config import DeployConfig, RunConfig, split_saved
 from .reports import RoundReport, write_json
 
 STATE_FILE = "state.json"
-
-
-def public_config(cfg: RunConfig) -> dict:
-    """The config as written to state.json and result.json: a password in the Redis URL is masked
-    (files on disk get copied around; secrets belong in the environment)."""
-    from ..store import redact_url
-
-    d = cfg.to_dict()
-    if d.get("redis"):
-        d["redis"] = redact_url(d["redis"])
-    return d
 
 
 @dataclass
@@ -36,7 +25,7 @@ class RunState:
     """The content of state.json.
 
     Attributes:
-        config: the run's settings (:func:`public_config`).
+        config: the run's settings and where it ran (:func:`~forgetful.runtime.config.public_config`).
         completed_rounds: rounds whose boundary is applied and whose report is saved.
         rounds: their reports.
         deployment: ``{"steps", "trajectories", "seconds"}`` of the final estimator's deployment
@@ -92,21 +81,25 @@ class RunState:
         write_json(Path(out) / STATE_FILE, self.to_dict())
 
     # -- resume ----------------------------------------------------------------------------------
-    def resume_config(self, out: Path, overrides: dict | None = None) -> RunConfig:
-        """The run's :class:`RunConfig` again, with where-it-runs ``overrides`` (empty values are
-        ignored); refused when they would change the run's identity."""
+    def resume_config(self, out: Path, deploy: DeployConfig | None = None) -> tuple[RunConfig, DeployConfig]:
+        """The run's settings again, and where to run it: ``deploy``'s settings where given (not
+        the defaults), else those saved; refused when the saved Redis URL lost its password."""
         d = dict(self.config)
         # state.json written before training protocols were declared: those runs trained with
         # early stopping (and named no policy digest; it is taken from the artifact now).
         d.setdefault("train_protocol", "early-stopping")
-        d.update({k: v for k, v in (overrides or {}).items() if v not in (None, "")})
-        if "***" in str(d.get("redis", "")):
+        try:
+            cfg, saved = split_saved(d)
+        except TypeError as e:
+            raise ForgetfulError(f"--resume {out}: {STATE_FILE} has unusable settings ({e})") from None
+        where = (deploy or DeployConfig()).over(saved)
+        if "***" in where.redis:
             raise ForgetfulError(f"--resume {out}: the run's Redis URL was saved without its password "
-                                 f"({d['redis']}); give it again with --redis URL (or $FORGETFUL_REDIS_URL)")
-        cfg = RunConfig.from_dict(d).validated()
-        if cfg.run_id != self.config["run_id"]:
+                                 f"({where.redis}); give it again with --redis URL (or $FORGETFUL_REDIS_URL)")
+        cfg = cfg.validated()
+        if cfg.run_id != self.config.get("run_id"):
             raise ForgetfulError("--resume: the settings given change the run's identity; drop them")
-        return cfg
+        return cfg, where.validated()
 
     # -- progress --------------------------------------------------------------------------------
     def report_of(self, r: int) -> RoundReport | None:
@@ -122,4 +115,4 @@ class RunState:
         self.rounds = [replace(e, deployment_loss=loss) if e.round == r else e for e in self.rounds]
 
 
-__all__ = ["STATE_FILE", "RunState", "public_config"]
+__all__ = ["STATE_FILE", "RunState"]

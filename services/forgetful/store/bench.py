@@ -189,13 +189,20 @@ def _s(v: object) -> str:
     return v.decode() if isinstance(v, bytes) else str(v)
 
 
-if __name__ == "__main__":
-    import argparse
+def _main(quick: bool = False, redis: str = "", binary: str = "") -> None:
+    """Benchmark the trajectory store (one JSON object on stdout)."""
     import json
 
-    ap = argparse.ArgumentParser(description="Benchmark the trajectory store.")
-    ap.add_argument("--quick", action="store_true", help="small counts (10,000 for the deletion)")
-    ap.add_argument("--redis", default=None, help="external server URL (default: embedded)")
-    ap.add_argument("--binary", default=None, help="redis-server binary for the embedded server")
-    a = ap.parse_args()
-    print(json.dumps(run_store_bench(quick=a.quick, url=a.redis, binary=a.binary), indent=1))
+    print(json.dumps(run_store_bench(quick=quick, url=redis or None, binary=binary or None), indent=1))
+
+
+if __name__ == "__main__":
+    import typer
+
+    def _cli(quick: bool = typer.Option(False, "--quick", help="Small counts (10,000 for the deletion)."),
+             redis: str = typer.Option("", help="External server URL (default: embedded)."),
+             binary: str = typer.Option("", help="redis-server binary for the embedded server.")) -> None:
+        """Benchmark the trajectory store (one JSON object on stdout)."""
+        _main(quick, redis, binary)
+
+    typer.run(_cli)

@@ -1,6 +1,6 @@
 """Shared test settings and fixtures: one torch thread per process (the machine has two cores,
 shared), a private short Ray temp folder for the whole session, the real local Ray cluster of the
-runtime tests, and real redis-server processes on free ports.
+runtime tests, real redis-server processes on free ports, and real Prometheus servers.
 """
 
 from __future__ import annotations
@@ -86,3 +86,24 @@ def redis_factory():
     yield start
     for s in reversed(started):
         s.stop()
+
+
+@pytest.fixture
+def prometheus_factory(tmp_path):
+    """Start real Prometheus servers (``test_deploy.PrometheusServer``: /usr/bin/prometheus on a
+    free loopback port, the test skipped where it is not installed) from a config dict; all are
+    stopped when the test ends."""
+    from test_deploy import PrometheusServer, _tool
+
+    binary = _tool("prometheus")
+    started: list = []
+
+    def start(config: dict):
+        d = tmp_path / f"prom{len(started)}"
+        d.mkdir()
+        started.append(PrometheusServer(config, d, binary))
+        return started[-1]
+
+    yield start
+    for p in started:
+        p.stop()

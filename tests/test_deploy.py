@@ -187,22 +187,6 @@ def deploy_prometheus_config(targets: dict[str, list[str] | Path], interval: str
     return cfg
 
 
-@pytest.fixture
-def prometheus_factory(tmp_path):
-    binary = _tool("prometheus")
-    started: list[PrometheusServer] = []
-
-    def start(config: dict) -> PrometheusServer:
-        d = tmp_path / f"prom{len(started)}"
-        d.mkdir()
-        started.append(PrometheusServer(config, d, binary))
-        return started[-1]
-
-    yield start
-    for p in started:
-        p.stop()
-
-
 # -- compose: schema and structure --------------------------------------------------------------
 
 def test_compose_validates_against_the_compose_spec(compose):

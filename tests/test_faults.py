@@ -211,39 +211,53 @@ def _kill_session(sid: int | None, marker: str) -> None:
             pass
 
 
+def _wait_for_line(proc: subprocess.Popen, needle: str, timeout: float) -> str:
+    """Block until ``proc`` writes ``needle`` to its stderr (the run's own progress display: the
+    event itself, no polling); returns everything it wrote up to there."""
+    import selectors
+
+    fd = proc.stderr.fileno()
+    seen = b""
+    deadline = time.monotonic() + timeout
+    with selectors.DefaultSelector() as sel:
+        sel.register(fd, selectors.EVENT_READ)
+        while time.monotonic() < deadline and sel.select(timeout=max(0.0, deadline - time.monotonic())):
+            chunk = os.read(fd, 65536)
+            if not chunk:  # the process closed stderr: it ended
+                break
+            seen += chunk
+            if needle.encode() in seen:
+                return seen.decode(errors="replace")
+    raise AssertionError(f"no {needle!r} on stderr within {timeout} s; so far:\n{seen.decode(errors='replace')[-3000:]}")
+
+
 def test_driver_killed_then_resume_matches_uninterrupted(ray_cluster, baseline, server, tmp_path) -> None:
     """SIGKILL `forgetful run` (driver, local cluster and all) once round 1 is complete; a first
     `forgetful run --resume DIR --redis URL` is stopped by SIGTERM, a second finishes the run with
-    the uninterrupted run's figures."""
+    the uninterrupted run's figures. Each signal is sent on the run's own progress line of round 2
+    (written after state.json saved round 1)."""
     out = tmp_path / "run"
     ray_tmp = Path("/tmp") / f"fgray-{os.getpid()}-{time.monotonic_ns() % 10**6}"  # short: socket paths
-    env = {**os.environ, "RAY_TMPDIR": str(ray_tmp), "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "RAY_TMPDIR": str(ray_tmp), "OMP_NUM_THREADS": "1", "COLUMNS": "200"}
     env.pop("RAY_ADDRESS", None)
     cfg = tiny()
-    cmd = [sys.executable, "-m", "forgetful.cli", "run", "--out", str(out), "--redis", server.url, "--quiet",
+    cmd = [sys.executable, "-m", "forgetful.cli", "run", "--out", str(out), "--redis", server.url,
            *tiny_cli_args(cfg)]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    state = out / "state.json"
     try:
-        deadline = time.monotonic() + 240
-        state = out / "state.json"
+        _wait_for_line(proc, "round 2/", 240)
         dashboards, listening = set(), set()
-        while time.monotonic() < deadline and proc.poll() is None:
+        for p in _tree(proc.pid):
             try:
-                if 1 in json.loads(state.read_text()).get("completed_rounds", []):
-                    break
-            except (OSError, ValueError):
+                # The web dashboard is dashboard/dashboard.py (dashboard/agent.py is the node agent).
+                cmdline = " ".join(p.cmdline())
+                if "dashboard/dashboard.py" in cmdline:
+                    dashboards.add("--host=127.0.0.1" in cmdline)
+                listening |= {c.laddr for c in p.net_connections("tcp") if c.status == psutil.CONN_LISTEN
+                              and c.laddr.port == 8265}
+            except psutil.Error:
                 pass
-            for p in _tree(proc.pid):
-                try:
-                    # The web dashboard is dashboard/dashboard.py (dashboard/agent.py is the node agent).
-                    cmdline = " ".join(p.cmdline())
-                    if "dashboard/dashboard.py" in cmdline:
-                        dashboards.add("--host=127.0.0.1" in cmdline)
-                    listening |= {c.laddr for c in p.net_connections("tcp") if c.status == psutil.CONN_LISTEN
-                                  and c.laddr.port == 8265}
-                except psutil.Error:
-                    pass
-            time.sleep(0.05)
         assert proc.poll() is None, proc.communicate()[1].decode()[-3000:]
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(30)
@@ -255,21 +269,20 @@ def test_driver_killed_then_resume_matches_uninterrupted(ray_cluster, baseline, 
     first = json.loads(state.read_text())
     assert first["completed_rounds"] == [1] and not (out / "result.json").exists()
 
-    resume = [sys.executable, "-m", "forgetful.cli", "run", "--resume", str(out), "--redis", server.url, "--quiet"]
+    resume = [sys.executable, "-m", "forgetful.cli", "run", "--resume", str(out), "--redis", server.url]
     # First resume: stopped by SIGTERM (docker stop, a scheduler) once it has started round 2 -
     # one line naming the resume command, exit 130, no traceback, its local cluster gone with it.
-    mtime = state.stat().st_mtime_ns
     proc = subprocess.Popen(resume, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     try:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and proc.poll() is None and state.stat().st_mtime_ns == mtime:
-            time.sleep(0.05)
+        before = _wait_for_line(proc, "round 2/", 240)
         assert proc.poll() is None, proc.communicate()[1][-2000:]
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=120)
-        time.sleep(1.0)
-        leftovers = [q.pid for q in psutil.process_iter(["cmdline"]) if str(ray_tmp) in " ".join(q.info["cmdline"] or [])]
+        err = before + err
+        # the cluster's processes end after their driver: wait for each (bounded), keep those left
+        ours = [q for q in psutil.process_iter(["cmdline"]) if str(ray_tmp) in " ".join(q.info["cmdline"] or [])]
+        leftovers = [q.pid for q in psutil.wait_procs(ours, timeout=10)[1]]
     finally:
         _kill_session(proc.pid, str(ray_tmp))
     assert proc.returncode == 130, err[-2000:]

@@ -9,7 +9,7 @@ import tempfile
 import time
 import urllib.request
 
-from test_deploy import _free_port, _tool, deploy_prometheus_config, prometheus_factory  # noqa: F401
+from test_deploy import _free_port, _tool, deploy_prometheus_config
 
 
 def _scrape(port: int) -> bytes | None:

@@ -40,7 +40,7 @@ SUBMIT_SCRIPT = REPO / "deploy" / "ray" / "submit_job.py"
 
 sys.path.insert(0, str(SUBMIT_SCRIPT.parent))
 from submit_job import DEFAULT_EXCLUDES  # noqa: E402
-from test_deploy import deploy_prometheus_config, prometheus_factory  # noqa: E402,F401 - fixture
+from test_deploy import deploy_prometheus_config  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not RAY.exists(), reason=f"no ray CLI next to {sys.executable}")
 

@@ -24,6 +24,7 @@ from faultkit import RUN_ID, arm, check_store_consistent, fired, tiny, tiny_cli_
 from forgetful.errors import ForgetfulError
 from forgetful.estimator.table import WeightsTable
 from forgetful.estimator.weights import parse_manifest
+from forgetful.runtime.config import DeployConfig
 from forgetful.runtime.coordinator import Run
 from forgetful.store import EmbeddedRedis, TrajectoryStore
 
@@ -35,7 +36,7 @@ def baseline(ray_cluster, tmp_path_factory):
     """The uninterrupted run (its own Redis, kept for the comparisons)."""
     server = EmbeddedRedis(tcp=True)
     out = tmp_path_factory.mktemp("baseline")
-    res = Run(tiny(redis=server.url), out).execute()
+    res = Run(tiny(), out, deploy=DeployConfig(redis=server.url)).execute()
     client = server.client()
     store = TrajectoryStore(client, RUN_ID)
     snap = {"ids": store.ids(), "by_round": store.count_by_round()}
@@ -90,7 +91,7 @@ def test_rollout_actor_killed_mid_collect(ray_cluster, fault_dir, baseline, serv
     trajectories and before it reported them: Ray restarts it, the retried call writes the same ids
     again, and the run ends as the uninterrupted one (no id twice, no step more)."""
     arm(fault_dir, "written", 2)
-    Run(tiny(redis=server.url), tmp_path).execute()
+    Run(tiny(), tmp_path, deploy=DeployConfig(redis=server.url)).execute()
     _killed(fault_dir, "written", 2)
     on_disk = json.loads((tmp_path / "result.json").read_text())
     r2 = on_disk["rounds"][1]
@@ -107,7 +108,7 @@ def test_learner_killed_mid_training(ray_cluster, fault_dir, baseline, server, t
     """The learner SIGKILLs itself inside its round-2 train call, after reading its training set
     and before training or publishing anything."""
     arm(fault_dir, "train", 2)
-    res = Run(tiny(redis=server.url), tmp_path).execute()
+    res = Run(tiny(), tmp_path, deploy=DeployConfig(redis=server.url)).execute()
     _killed(fault_dir, "train", 2)
     r2 = res["rounds"][1]
     assert r2["faults"]["restarted_actors"] + r2["faults"]["replaced_actors"] >= 1, r2["faults"]
@@ -146,7 +147,7 @@ def test_redis_killed_and_restarted_mid_collect(ray_cluster, fault_dir, baseline
     t.start()
     caplog.set_level("WARNING")
     try:
-        res = Run(tiny(redis=server.url), tmp_path).execute()
+        res = Run(tiny(), tmp_path, deploy=DeployConfig(redis=server.url)).execute()
     finally:
         over.set()
     t.join(30)
@@ -173,7 +174,8 @@ def test_store_full_stops_cleanly_and_evicts_nothing(ray_cluster, redis_factory,
     used = int(c.info("memory")["used_memory"])
     c.config_set("maxmemory", used + 400_000)
     with pytest.raises(ForgetfulError) as ei:
-        Run(tiny(redis=s.url, samples_per_round=2000, rounds=6, actors=1, envs_per_actor=4), tmp_path).execute()
+        Run(tiny(samples_per_round=2000, rounds=6, actors=1, envs_per_actor=4), tmp_path,
+            deploy=DeployConfig(redis=s.url)).execute()
     msg = str(ei.value)
     assert "\n" not in msg and "maxmemory" in msg and "full" in msg, msg
     assert c.info("stats")["evicted_keys"] == 0
@@ -209,39 +211,53 @@ def _kill_session(sid: int | None, marker: str) -> None:
             pass
 
 
+def _wait_for_line(proc: subprocess.Popen, needle: str, timeout: float) -> str:
+    """Block until ``proc`` writes ``needle`` to its stderr (the run's own progress display: the
+    event itself, no polling); returns everything it wrote up to there."""
+    import selectors
+
+    fd = proc.stderr.fileno()
+    seen = b""
+    deadline = time.monotonic() + timeout
+    with selectors.DefaultSelector() as sel:
+        sel.register(fd, selectors.EVENT_READ)
+        while time.monotonic() < deadline and sel.select(timeout=max(0.0, deadline - time.monotonic())):
+            chunk = os.read(fd, 65536)
+            if not chunk:  # the process closed stderr: it ended
+                break
+            seen += chunk
+            if needle.encode() in seen:
+                return seen.decode(errors="replace")
+    raise AssertionError(f"no {needle!r} on stderr within {timeout} s; so far:\n{seen.decode(errors='replace')[-3000:]}")
+
+
 def test_driver_killed_then_resume_matches_uninterrupted(ray_cluster, baseline, server, tmp_path) -> None:
     """SIGKILL `forgetful run` (driver, local cluster and all) once round 1 is complete; a first
     `forgetful run --resume DIR --redis URL` is stopped by SIGTERM, a second finishes the run with
-    the uninterrupted run's figures."""
+    the uninterrupted run's figures. Each signal is sent on the run's own progress line of round 2
+    (written after state.json saved round 1)."""
     out = tmp_path / "run"
     ray_tmp = Path("/tmp") / f"fgray-{os.getpid()}-{time.monotonic_ns() % 10**6}"  # short: socket paths
-    env = {**os.environ, "RAY_TMPDIR": str(ray_tmp), "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "RAY_TMPDIR": str(ray_tmp), "OMP_NUM_THREADS": "1", "COLUMNS": "200"}
     env.pop("RAY_ADDRESS", None)
-    cfg = tiny(redis=server.url)
-    cmd = [sys.executable, "-m", "forgetful.cli", "run", "--out", str(out), "--redis", server.url, "--quiet",
+    cfg = tiny()
+    cmd = [sys.executable, "-m", "forgetful.cli", "run", "--out", str(out), "--redis", server.url,
            *tiny_cli_args(cfg)]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    state = out / "state.json"
     try:
-        deadline = time.monotonic() + 240
-        state = out / "state.json"
+        _wait_for_line(proc, "round 2/", 240)
         dashboards, listening = set(), set()
-        while time.monotonic() < deadline and proc.poll() is None:
+        for p in _tree(proc.pid):
             try:
-                if 1 in json.loads(state.read_text()).get("completed_rounds", []):
-                    break
-            except (OSError, ValueError):
+                # The web dashboard is dashboard/dashboard.py (dashboard/agent.py is the node agent).
+                cmdline = " ".join(p.cmdline())
+                if "dashboard/dashboard.py" in cmdline:
+                    dashboards.add("--host=127.0.0.1" in cmdline)
+                listening |= {c.laddr for c in p.net_connections("tcp") if c.status == psutil.CONN_LISTEN
+                              and c.laddr.port == 8265}
+            except psutil.Error:
                 pass
-            for p in _tree(proc.pid):
-                try:
-                    # The web dashboard is dashboard/dashboard.py (dashboard/agent.py is the node agent).
-                    cmdline = " ".join(p.cmdline())
-                    if "dashboard/dashboard.py" in cmdline:
-                        dashboards.add("--host=127.0.0.1" in cmdline)
-                    listening |= {c.laddr for c in p.net_connections("tcp") if c.status == psutil.CONN_LISTEN
-                                  and c.laddr.port == 8265}
-                except psutil.Error:
-                    pass
-            time.sleep(0.05)
         assert proc.poll() is None, proc.communicate()[1].decode()[-3000:]
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(30)
@@ -253,21 +269,20 @@ def test_driver_killed_then_resume_matches_uninterrupted(ray_cluster, baseline, 
     first = json.loads(state.read_text())
     assert first["completed_rounds"] == [1] and not (out / "result.json").exists()
 
-    resume = [sys.executable, "-m", "forgetful.cli", "run", "--resume", str(out), "--redis", server.url, "--quiet"]
+    resume = [sys.executable, "-m", "forgetful.cli", "run", "--resume", str(out), "--redis", server.url]
     # First resume: stopped by SIGTERM (docker stop, a scheduler) once it has started round 2 -
     # one line naming the resume command, exit 130, no traceback, its local cluster gone with it.
-    mtime = state.stat().st_mtime_ns
     proc = subprocess.Popen(resume, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     try:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and proc.poll() is None and state.stat().st_mtime_ns == mtime:
-            time.sleep(0.05)
+        before = _wait_for_line(proc, "round 2/", 240)
         assert proc.poll() is None, proc.communicate()[1][-2000:]
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=120)
-        time.sleep(1.0)
-        leftovers = [q.pid for q in psutil.process_iter(["cmdline"]) if str(ray_tmp) in " ".join(q.info["cmdline"] or [])]
+        err = before + err
+        # the cluster's processes end after their driver: wait for each (bounded), keep those left
+        ours = [q for q in psutil.process_iter(["cmdline"]) if str(ray_tmp) in " ".join(q.info["cmdline"] or [])]
+        leftovers = [q.pid for q in psutil.wait_procs(ours, timeout=10)[1]]
     finally:
         _kill_session(proc.pid, str(ray_tmp))
     assert proc.returncode == 130, err[-2000:]

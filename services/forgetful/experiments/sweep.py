@@ -16,7 +16,8 @@ A sweep file has four top-level keys (any other is refused)::
         seed: [0, 1, 2]
 
 Every key of ``settings`` and of a block is a :class:`~forgetful.runtime.config.RunConfig` field
-(``redis``, ``ray_address``, ``metrics_port``, ``run_id`` and ``policy_digest`` are the sweep's to set); a block value
+(``run_id`` and ``policy_digest`` are the sweep's to set, and where the runs run is its
+``--redis`` and ``--ray-address``); a block value
 that is a list is an axis, a scalar is one value, and a block overrides ``settings``. Runs are the
 union of the blocks' products, deduplicated by run id. Sweeps default to ``actors: 1`` so that
 several runs fit on a few cores.
@@ -24,9 +25,10 @@ several runs fit on a few cores.
 How runs execute (and why): each run is a separate ``python -m forgetful.experiments.sweep child``
 process, a Ray *driver* that joins the sweep's cluster (its rollout and learner actors run there) and
 the sweep's Redis. A run that crashes, leaks memory or is killed cannot take the sweep or other runs
-with it, its log is its own file, and resuming it is exactly ``Run.resume``. Nesting the coordinator
-inside a Ray task would save a process start per run but would put a long-lived driver inside a
-worker slot and couple failures. Children die with the sweep (``PR_SET_PDEATHSIG``).
+with it, its log is its own file, and resuming it is exactly ``forgetful run --resume``
+(``Run.resume``, one ``RunState``). Nesting the coordinator inside a Ray task would save a process
+start per run but would put a long-lived driver inside a worker slot and couple failures. Children
+die with the sweep (``PR_SET_PDEATHSIG``).
 
 Invariants:
   * the folder of a run is ``DIR/runs/<run_id>/``; ``result.json`` there means finished, and a
@@ -39,7 +41,6 @@ Invariants:
 
 from __future__ import annotations
 
-import argparse
 import ctypes
 import fcntl
 import itertools
@@ -49,23 +50,27 @@ import re
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
+import typer
+
 from ..errors import ForgetfulError
-from ..runtime.config import RunConfig
+from ..runtime.config import DeployConfig, RunConfig
+from ..runtime.options import command
+from ..runtime.reports import RESULT_FILE
+from ..runtime.services import ServiceOptions, Services
+from ..runtime.state import STATE_FILE, RunState
 
 #: Top-level keys of a sweep file.
 SWEEP_KEYS = ("name", "parallel", "settings", "grid")
-#: RunConfig fields the sweep itself sets for every run.
-MANAGED = ("redis", "ray_address", "metrics_port", "run_id", "extra", "policy_digest")
+#: RunConfig fields the sweep itself sets for every run (where runs run, DeployConfig, is the
+#: sweep's too: its --redis and --ray-address).
+MANAGED = ("run_id", "policy_digest")
 #: Settings a sweep changes from RunConfig's defaults (unless the file sets them).
 SWEEP_DEFAULTS = {"actors": 1}
 
-RESULT_FILE = "result.json"
-STATE_FILE = "state.json"
 CONFIG_FILE = "config.json"
 LOG_FILE = "run.log"
 
@@ -310,14 +315,6 @@ def _error_line(path: Path) -> str:
     return _last_line(path)
 
 
-class _Interrupted(Exception):
-    pass
-
-
-def _raise_interrupt(signum, frame):
-    raise _Interrupted(signal.Signals(signum).name)
-
-
 class Sweep:
     """Executes a :class:`SweepSpec` into ``options.out``; see the module docstring for the invariants."""
 
@@ -330,85 +327,8 @@ class Sweep:
         self.runs = [RunStatus(cfg, self.opt.out / "runs" / cfg.run_id) for cfg in spec.runs]
         par = self.opt.parallel or spec.parallel or max(1, (os.cpu_count() or 2) // 2)
         self.parallel = max(1, par)
-        self._redis = None
         self._redis_url = self.opt.redis
         self._ray_address = self.opt.ray_address
-        self._owns_ray = False
-        self._ray_tmp: str | None = None
-
-    # -- services --------------------------------------------------------------------------------
-    def _start_redis(self) -> None:
-        if self._redis_url:
-            from ..store import connect
-
-            client, _ = connect(self._redis_url)  # checks reachability and the eviction policy now
-            client.close()
-            return
-        from ..store import EmbeddedRedis
-
-        rdir = self.opt.out / "redis"
-        rdir.mkdir(parents=True, exist_ok=True)
-        info = rdir / "server.json"
-        if info.exists():  # a server left running by a sweep that was killed: shut it down (AOF synced)
-            self._shutdown_orphan(info, rdir)
-        # The server's own --dir comes last on its command line, so the AOF lives in DIR/redis and a
-        # restarted sweep reloads it (the runs that were interrupted need their data back).
-        self._redis = EmbeddedRedis(appendonly=True, appendfsync="everysec", tcp=True,
-                                    extra_args=("--dir", str(rdir)))
-        self._redis_url = self._redis.url
-        pid = getattr(getattr(self._redis, "_proc", None), "pid", None)
-        info.write_text(json.dumps({"pid": pid, "url": self._redis_url}))
-
-    @staticmethod
-    def _shutdown_orphan(info: Path, rdir: Path) -> None:
-        """Stop the server ``info`` names if it is still up and really serves ``rdir`` (redis-server
-        rewrites its process title, so the check asks the server for its ``dir``)."""
-        import redis
-
-        try:
-            url = json.loads(info.read_text())["url"]
-            c = redis.Redis.from_url(url, socket_connect_timeout=2, socket_timeout=5)
-            if Path(c.config_get("dir").get("dir", "")).resolve() == rdir.resolve():
-                try:
-                    c.shutdown()
-                except redis.ConnectionError:
-                    pass  # the server closes the connection as it exits
-                time.sleep(0.5)
-        except (OSError, ValueError, KeyError, redis.RedisError):
-            pass
-
-    def _start_ray(self) -> None:
-        if self._ray_address:
-            return
-        import ray
-
-        per_run = max(r.cfg.actors for r in self.runs) + 1  # rollout actors + the learner
-        tmp = os.environ.get("RAY_TMPDIR") or None
-        if tmp is None:  # short path: Ray's socket names must stay under about 100 bytes
-            self._ray_tmp = tmp = tempfile.mkdtemp(prefix="fgray-", dir="/tmp")
-        ray.init(num_cpus=max(os.cpu_count() or 1, self.parallel * per_run), include_dashboard=False,
-                 _temp_dir=tmp, log_to_driver=False, logging_level="WARNING")
-        self._owns_ray = True
-        self._ray_address = ray.get_runtime_context().gcs_address
-
-    def _stop_services(self) -> None:
-        if self._owns_ray:
-            import ray
-
-            ray.shutdown()
-            self._owns_ray = False
-        if self._ray_tmp:
-            import shutil
-
-            shutil.rmtree(self._ray_tmp, ignore_errors=True)
-            self._ray_tmp = None
-        if self._redis is not None:
-            self._redis.stop()
-            self._redis = None
-            try:
-                (self.opt.out / "redis" / "server.json").unlink()
-            except OSError:
-                pass
 
     # -- runs ------------------------------------------------------------------------------------
     def _launch(self, rs: RunStatus) -> None:
@@ -480,8 +400,6 @@ class Sweep:
         return Group(head, t) if counts["running"] else Group(head)
 
     def execute(self) -> SweepSummary:
-        from rich.live import Live
-
         out = self.opt.out
         out.mkdir(parents=True, exist_ok=True)
         lock = open(out / "sweep.lock", "w")
@@ -498,37 +416,26 @@ class Sweep:
                          f"{sum((r.dir / STATE_FILE).exists() for r in pending)} to resume, "
                          f"{self.parallel} at once -> {out}")
         interrupted = False
-        old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGHUP)}
         try:
             if pending:
-                self._start_redis()
-                self._start_ray()
-            # After ray.init, which installs its own (process-ending) SIGTERM handler: a SIGTERM must
-            # reach our cleanup, which stops the runs and shuts Redis down with its AOF synced.
-            for s in old:
-                signal.signal(s, _raise_interrupt)
-            if pending:
-                queue = list(pending)
-                with Live(self._render(), console=self.console, refresh_per_second=2, transient=False) as live:
-                    while queue or any(r.state == "running" for r in self.runs):
-                        for rs in self.runs:
-                            if rs.state == "running" and rs.proc is not None and rs.proc.poll() is not None:
-                                self._finished(rs, rs.proc.returncode)
-                        while queue and sum(r.state == "running" for r in self.runs) < self.parallel:
-                            self._launch(queue.pop(0))
-                        live.update(self._render())
-                        time.sleep(0.5)
-                if not self.console.is_terminal:
-                    self.console.line()
-        except (KeyboardInterrupt, _Interrupted) as e:
+                per_run = max(r.cfg.actors for r in self.runs) + 1  # rollout actors + the learner
+                # The embedded Redis keeps its AOF in DIR/redis, so a restarted sweep reloads it
+                # (the runs that were interrupted need their data back); a given Ray cluster is
+                # joined by the child runs only.
+                opts = ServiceOptions(redis=self.opt.redis, redis_dir=out / "redis",
+                                      ray_address=self.opt.ray_address, ray=not self.opt.ray_address,
+                                      num_cpus=max(os.cpu_count() or 1, self.parallel * per_run))
+                with Services(opts) as svc:
+                    self._redis_url, self._ray_address = svc.redis_url, svc.ray_address
+                    try:
+                        self._run_all(pending)
+                    finally:
+                        self._stop_children()  # before the services they use go
+        except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM/SIGHUP (services.Interrupted)
             interrupted = True
             self.console.log(f"sweep interrupted ({e or 'SIGINT'}): stopping running runs; run the same command "
                              "again to resume")
         finally:
-            for s, h in old.items():
-                signal.signal(s, h)
-            self._stop_children()
-            self._stop_services()
             summary = SweepSummary(total=len(self.runs), done=sum(r.state == "done" for r in self.runs),
                                    skipped=skipped, failed=[r.cfg.run_id for r in self.runs if r.state == "failed"],
                                    interrupted=interrupted)
@@ -540,6 +447,22 @@ class Sweep:
             written = build_report(out)
             self.console.log(f"report: {out / 'tables.md'} and {len(written) - 1} plots")
         return summary
+
+    def _run_all(self, pending: list[RunStatus]) -> None:
+        from rich.live import Live
+
+        queue = list(pending)
+        with Live(self._render(), console=self.console, refresh_per_second=2, transient=False) as live:
+            while queue or any(r.state == "running" for r in self.runs):
+                for rs in self.runs:
+                    if rs.state == "running" and rs.proc is not None and rs.proc.poll() is not None:
+                        self._finished(rs, rs.proc.returncode)
+                while queue and sum(r.state == "running" for r in self.runs) < self.parallel:
+                    self._launch(queue.pop(0))
+                live.update(self._render())
+                time.sleep(0.5)
+        if not self.console.is_terminal:
+            self.console.line()
 
     def _stop_children(self) -> None:
         live = [r for r in self.runs if r.state == "running" and r.proc is not None]
@@ -581,66 +504,77 @@ def _die_with_parent(parent: int) -> None:
         sys.exit(143)
 
 
-def run_child(run_dir: Path, redis_url: str, ray_address: str) -> dict:
-    """Run (or resume) the run whose ``config.json`` is in ``run_dir``; returns its result.
+def run_child(run_dir: Path, deploy: DeployConfig) -> dict:
+    """Run (or resume) the run whose ``config.json`` is in ``run_dir`` on the sweep's Redis and
+    Ray cluster (``deploy.redis``, ``deploy.ray_address``); returns its result.
 
     Resume needs the run's data in Redis: when ``state.json`` lists completed rounds but the store
     has lost the weights of the last one (a Redis that was wiped), the run starts over, and says so.
     A run that died before completing its first round left partial data: that is dropped first.
     """
     from ..estimator.table import WeightsTable
+    from ..runtime.config import split_saved
     from ..runtime.coordinator import Run
     from ..store import TrajectoryStore, connect
 
     run_dir = Path(run_dir)
-    cfg = RunConfig.from_dict(json.loads((run_dir / CONFIG_FILE).read_text()))
-    cfg = replace(cfg, redis=redis_url, ray_address=ray_address)
-    client, _ = connect(redis_url)
+    cfg, _ = split_saved(json.loads((run_dir / CONFIG_FILE).read_text()))
+    client, _ = connect(deploy.redis)
     try:
         store = TrajectoryStore(client, cfg.run_id)
         latest = WeightsTable(store).latest_version()
-        state_p = run_dir / STATE_FILE
-        completed = []
-        if state_p.exists():
-            completed = json.loads(state_p.read_text()).get("completed_rounds", [])
+        completed = RunState.load(run_dir).completed_rounds if RunState.exists(run_dir) else []
         if completed and latest >= max(completed):
             print(f"resuming after round {max(completed)} (weights version {latest} in the store)", flush=True)
-            return Run.resume(run_dir, {"redis": redis_url, "ray_address": ray_address}, _say).execute()
+            return Run.resume(run_dir, deploy, _say).execute()
         if completed:
             print(f"state.json lists rounds {completed} but the store has weights version {latest}: "
                   "its data is gone, starting over", flush=True)
         removed = store.drop()
         if removed:
             print(f"dropped {removed} keys left by an earlier attempt of {cfg.run_id}", flush=True)
-        if state_p.exists():
-            state_p.unlink()
+        (run_dir / STATE_FILE).unlink(missing_ok=True)
     finally:
         client.close()
-    return Run(cfg, run_dir, _say).execute()
+    return Run(cfg, run_dir, _say, deploy).execute()
 
 
 def _say(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def _main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m forgetful.experiments.sweep")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    c = sub.add_parser("child", help="(internal) run one run of a sweep")
-    c.add_argument("run_dir", type=Path)
-    c.add_argument("--redis", required=True)
-    c.add_argument("--ray-address", required=True)
-    c.add_argument("--parent-pid", type=int, default=0)
-    a = ap.parse_args(argv)
-    _die_with_parent(a.parent_pid)
+_child_app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,
+                         help="(internal) the child processes of forgetful sweep")
+
+
+@_child_app.callback()
+def _child_root() -> None:
+    """(internal) the child processes of forgetful sweep."""
+
+
+def _child_extra() -> list:
+    import inspect
+
+    kw = inspect.Parameter.KEYWORD_ONLY
+    return [inspect.Parameter("run_dir", kw, annotation=Path,
+                              default=typer.Argument(..., help="The run's folder (its config.json).")),
+            inspect.Parameter("parent_pid", kw, annotation=int,
+                              default=typer.Option(0, help="The sweep's pid (this process dies with it)."))]
+
+
+@_child_app.command("child")
+@command(DeployConfig, extra=_child_extra())
+def _child(configs: dict, run_dir: Path, parent_pid: int) -> None:
+    """Run one run of a sweep (where it runs: the DeployConfig options; the sweep gives --redis and
+    --ray-address, the rest come from the user's FORGETFUL_* variables)."""
+    _die_with_parent(parent_pid)
     try:
-        res = run_child(a.run_dir, a.redis, a.ray_address)
+        res = run_child(run_dir, configs["DeployConfig"])
     except ForgetfulError as e:
         print(f"error: {e}", flush=True)
-        return 2
+        raise typer.Exit(2) from None
     print(f"[{time.strftime('%H:%M:%S')}] finished: robustness gap {res['robustness_gap']['mean']:.3f}", flush=True)
-    return 0
 
 
 if __name__ == "__main__":
-    sys.exit(_main())
+    _child_app(prog_name="python -m forgetful.experiments.sweep")

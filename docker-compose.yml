@@ -16,7 +16,12 @@ x-forgetful-image: &forgetful-image
   build:
     context: .
     dockerfile: deploy/Dockerfile
-  image: forgetful:local
+    args:
+      # Any Python 3.11 image (deploy/offline/python.Dockerfile makes one from plain Debian).
+      FORGETFUL_BASE_IMAGE: ${FORGETFUL_BASE_IMAGE:-python:3.11-slim}
+      # 1: install only from the wheels in deploy/wheels/ (no index; see its README.md).
+      OFFLINE: ${FORGETFUL_OFFLINE:-0}
+  image: ${FORGETFUL_IMAGE:-forgetful:local}
 
 x-ray-env: &ray-env
   # Ray 2.61 requires a shared token for its RPC, dashboard and job API.
@@ -32,7 +37,7 @@ x-ray-env: &ray-env
 
 services:
   redis:
-    image: redis:7.2
+    image: ${REDIS_IMAGE:-redis:7.2}
     user: redis
     # The password goes to redis-server on stdin (`-` = read more config from stdin), so it is in
     # no file and no process argument list. `exec` with a here-document (not a pipe) makes
@@ -129,7 +134,7 @@ services:
     restart: unless-stopped
 
   prometheus:
-    image: prom/prometheus:v2.55.1
+    image: ${PROMETHEUS_IMAGE:-prom/prometheus:v2.55.1}
     command:
       - --config.file=/etc/prometheus/prometheus.yml
       - --storage.tsdb.path=/prometheus
@@ -150,7 +155,10 @@ services:
     restart: unless-stopped
 
   grafana:
-    image: grafana/grafana-oss:11.4.0
+    # In the `grafana` profile, which .env.example turns on (COMPOSE_PROFILES=grafana): leave it
+    # out of COMPOSE_PROFILES (or run without .env's value) for a stack without Grafana.
+    profiles: [grafana]
+    image: ${GRAFANA_IMAGE:-grafana/grafana-oss:11.4.0}
     environment:
       GF_SECURITY_ADMIN_USER: admin
       GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:?set GRAFANA_ADMIN_PASSWORD in .env (see .env.example)}

@@ -328,7 +328,8 @@ def test_ray_head_worker_and_demo_commands(compose):
 
 def test_redis_is_durable_and_never_evicts(compose):
     redis = _services(compose)["redis"]
-    assert redis["image"].startswith("redis:7")
+    assert redis["image"] == "${REDIS_IMAGE:-redis:7.2}"  # swappable; the public image by default
+    assert _interpolate(redis["image"], {}).startswith("redis:7")
     conf = (DEPLOY / "redis" / "redis.conf").read_text()
     directives = dict(line.split(None, 1) for line in conf.splitlines() if line and not line.startswith("#"))
     assert directives["appendonly"] == "yes"
@@ -416,19 +417,57 @@ def test_compose_redis_command_runs_a_real_server(compose, tmp_path):
 
 def test_dockerfile_is_cpu_torch_pinned_and_copies_what_exists():
     text = (DEPLOY / "Dockerfile").read_text()
-    assert re.search(r"^FROM python:3\.11-slim\s*$", text, re.M)
-    pin = re.search(r"pip install torch==(\S+) --index-url (\S+)", text)
-    assert pin and pin.group(1) == "2.13.0" and pin.group(2) == "https://download.pytorch.org/whl/cpu"
-    assert text.index("torch==2.13.0") < text.index("pip install .")
+    # The base image is a build argument whose default is the public python:3.11-slim.
+    assert re.search(r"^ARG FORGETFUL_BASE_IMAGE=python:3\.11-slim\s*$", text, re.M)
+    froms = re.findall(r"^FROM (\S+)", text, re.M)
+    assert froms and all(f == "${FORGETFUL_BASE_IMAGE}" for f in froms), froms
+    assert re.search(r"^ARG TORCH_INDEX_URL=https://download\.pytorch\.org/whl/cpu\s*$", text, re.M)
+    pin = re.search(r'pip install torch==(\S+) --index-url "\$TORCH_INDEX_URL"', text)
+    assert pin and pin.group(1) == "2.13.0"
+    assert re.search(r"pip install torch==2\.13\.0 --no-index --find-links /wheels", text)  # OFFLINE=1
+    # torch before anything else is installed (so nothing else can pull the CUDA build).
+    assert text.index("torch==2.13.0") < text.index("-r /tmp/requirements.txt") < text.index("pip install --no-deps")
     pyproject = (REPO / "pyproject.toml").read_text()
     assert '"torch==2.13.0"' in pyproject
     for line in re.findall(r"^COPY (.+)$", text, re.M):
+        if line.startswith("--from="):
+            continue
         *sources, _dest = line.split()
         for src in sources:
             assert (REPO / src).exists(), f"Dockerfile copies {src}, which does not exist"
     assert re.search(r"^USER (?!root)\w+", text, re.M)
-    ignore = (DEPLOY / "Dockerfile.dockerignore").read_text().split()
+    # The wheels only reach the discarded install stage, never the image.
+    final = text[text.rindex("\nFROM "):]
+    assert "/wheels" not in final and "COPY --from=install /opt/forgetful /opt/forgetful" in final
+    # At the repository root, where both builders (BuildKit and the classic one) read it.
+    ignore = (REPO / ".dockerignore").read_text().split()
     assert {".venv", ".git", ".env"} <= set(ignore)
+
+
+def test_images_are_swappable_with_public_defaults(compose):
+    svcs = _services(compose)
+    build = svcs["ray-head"]["build"]
+    assert build["args"]["FORGETFUL_BASE_IMAGE"] == "${FORGETFUL_BASE_IMAGE:-python:3.11-slim}"
+    assert build["args"]["OFFLINE"] == "${FORGETFUL_OFFLINE:-0}"
+    assert _interpolate(svcs["ray-head"]["image"], {}) == "forgetful:local"
+    assert _interpolate(svcs["prometheus"]["image"], {}) == "prom/prometheus:v2.55.1"
+    assert _interpolate(svcs["grafana"]["image"], {}) == "grafana/grafana-oss:11.4.0"
+    assert _interpolate(svcs["redis"]["image"], {"REDIS_IMAGE": "local/redis:7"}) == "local/redis:7"
+    for name in ("python", "redis", "prometheus"):  # stand-ins for machines without a registry
+        assert re.search(r"^ARG BASE=debian:bookworm$", (DEPLOY / "offline" / f"{name}.Dockerfile").read_text(), re.M)
+    assert (DEPLOY / "wheels" / "README.md").is_file()
+    r = subprocess.run(["git", "check-ignore", "-q", "deploy/wheels/torch-2.13.0+cpu-cp311-cp311-linux_x86_64.whl"],
+                       cwd=REPO, timeout=10)
+    assert r.returncode == 0, "wheels in deploy/wheels/ must be git-ignored"
+
+
+def test_grafana_is_in_a_profile_that_env_example_turns_on(compose):
+    svcs = _services(compose)
+    assert svcs["grafana"]["profiles"] == ["grafana"]
+    assert all("profiles" not in s for n, s in svcs.items() if n != "grafana")
+    example = dict(line.split("=", 1) for line in (REPO / ".env.example").read_text().splitlines()
+                   if line and not line.startswith("#"))
+    assert example["COMPOSE_PROFILES"] == "grafana"
 
 
 # -- Prometheus -----------------------------------------------------------------------------------

@@ -35,7 +35,7 @@ class WeightsTable:
         m = parse_manifest(manifest)
         if int(m.version) != int(version):
             raise WeightsError(f"manifest says version {m.version}, publishing as {version}")
-        with self.client.pipeline() as pipe:
+        with self.client.pipeline(transaction=True) as pipe:  # explicit: a RedisCluster defaults to none
             while True:
                 try:
                     pipe.watch(self._latest)

@@ -31,6 +31,7 @@ import json
 import logging
 import re
 import threading
+import time
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -38,6 +39,8 @@ import redis
 from redis.exceptions import NoScriptError, OutOfMemoryError, ResponseError
 
 from . import lua
+from .cluster import MOVED_ERRORS as CLUSTER_RETRY
+from .cluster import is_cluster, node_client, refresh
 from .deletion import Deletion, RoundDeletion, matched_count, sample_positions, seed_words
 from .errors import CorruptEntry, SchemaError, StoreError
 from .server import check_no_eviction
@@ -254,7 +257,32 @@ class TrajectoryStore:
         step. A lost connection is retried with the client's retry policy (as redis-py's pipelines
         do): the whole exchange is idempotent.
         """
-        pool = self.client.connection_pool
+        if is_cluster(self.client):
+            return self._exchange_cluster(stream, n_sets, last)
+        return self._exchange_on(self.client.connection_pool, stream, n_sets, last)
+
+    def _exchange_cluster(self, stream: memoryview, n_sets: int, last: tuple) -> list:
+        """:meth:`_exchange` on a Redis Cluster: on the master of the run's slot (all of its keys
+        share it). After a lost connection or a moved slot (a failover) the slot map is read again
+        and the whole exchange resent, for as long as the client's retries would wait."""
+        retry = getattr(self.client, "retry", None)
+        deadline = time.monotonic() + _retry_budget_s(retry)
+        while True:
+            node = node_client(self.client, self.keys.idx)
+            try:
+                replies = self._exchange_on(node.connection_pool, stream, n_sets, last)
+            except CLUSTER_RETRY as e:
+                log.warning("run %s: cluster node lost (%s: %s); finding the slot's master again", self.run_id,
+                            type(e).__name__, e)
+            else:
+                if not any(isinstance(r, CLUSTER_RETRY) for r in replies):
+                    return replies
+                log.warning("run %s: the run's slot moved (%s); resending the batch", self.run_id,
+                            next(r for r in replies if isinstance(r, CLUSTER_RETRY)))
+            refresh(self.client, self.keys.idx, deadline)
+
+    @staticmethod
+    def _exchange_on(pool, stream: memoryview, n_sets: int, last: tuple) -> list:
         try:
             conn = pool.get_connection()
         except TypeError:  # redis-py before 5.3 wants a command name
@@ -572,6 +600,17 @@ class TrajectoryStore:
         self.client.srem(RUNS_KEY, self.run_id)
         self._schema = None
         return int(removed)
+
+
+def _retry_budget_s(retry) -> float:
+    """Seconds a redis-py Retry would keep retrying (its backoff summed), at least 30."""
+    total = 0.0
+    try:
+        for n in range(1, retry.get_retries() + 1):
+            total += retry._backoff.compute(n)
+    except AttributeError:  # another Retry implementation
+        pass
+    return max(total, 30.0)
 
 
 SCORE_SHIFT = 2**21

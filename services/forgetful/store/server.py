@@ -28,6 +28,8 @@ from redis.backoff import ExponentialBackoff
 from redis.exceptions import AuthenticationError, NoPermissionError, ResponseError
 from redis.retry import Retry
 
+from .cluster import SCHEMES as CLUSTER_SCHEMES
+from .cluster import cluster_client
 from .errors import StoreError
 
 log = logging.getLogger("forgetful.store")
@@ -49,10 +51,8 @@ def redact_url(url: str) -> str:
     if parts.password is None:
         return url
     user = quote(parts.username or "", safe="")
-    host = parts.hostname or ""
-    if ":" in host:
-        host = f"[{host}]"
-    netloc = f"{user}:***@{host}" + (f":{parts.port}" if parts.port else "")
+    hosts = parts.netloc.rpartition("@")[2]  # host:port, or a cluster's seed list host:port,host:port
+    netloc = f"{user}:***@{hosts}"
     return urlunsplit((parts.scheme, netloc, parts.path, parts.query, parts.fragment))
 
 
@@ -299,7 +299,16 @@ def eviction_policy(client: redis.Redis) -> str:
 
 
 def check_no_eviction(client: redis.Redis, where: str = "the server") -> None:
-    """Refuse a server that may evict keys: the store is the experiment's record, not a cache."""
+    """Refuse a server that may evict keys: the store is the experiment's record, not a cache.
+
+    On a Redis Cluster every master is checked (any of them may come to hold a run's slot)."""
+    from .cluster import is_cluster, masters
+
+    if is_cluster(client):
+        for node in masters(client):
+            kw = node.connection_pool.connection_kwargs
+            check_no_eviction(node, f"{where} (cluster node {kw.get('host')}:{kw.get('port')})")
+        return
     policy = eviction_policy(client)
     if policy != "noeviction":
         raise StoreError(f"Redis at {where} has maxmemory-policy {policy!r}, which can silently evict "
@@ -315,7 +324,9 @@ def connect(url: str | None = None, *, password: str | None = None, username: st
     Returns ``(client, embedded)``; ``embedded`` is the :class:`EmbeddedRedis` started here (stop it
     when done; it also stops at exit) or None for an external server. ``url`` may be ``redis://``,
     ``rediss://`` (TLS; ``ssl_ca_certs=...`` etc. as query arguments or keywords) or ``unix://``,
-    with ``user:password@`` in it or given as keywords (or ``$FORGETFUL_REDIS_PASSWORD``).
+    with ``user:password@`` in it or given as keywords (or ``$FORGETFUL_REDIS_PASSWORD``); or
+    ``redis+cluster://`` / ``rediss+cluster://`` with one or more seed nodes ``host:port,...`` for
+    a Redis Cluster (:mod:`forgetful.store.cluster`; the client is then a ``RedisCluster``).
     Raises StoreError (naming the URL without its password) when the server is unreachable, refuses
     the credentials, or has an eviction policy other than noeviction.
     """
@@ -327,31 +338,38 @@ def connect(url: str | None = None, *, password: str | None = None, username: st
         url = embedded.url
         password = password or embedded.password
     shown = redact_url(url)
-    scheme = urlsplit(url).scheme
-    if scheme not in ("redis", "rediss", "unix"):
-        raise StoreError(f"Redis URL {shown!r} must start with redis://, rediss:// or unix://")
+    try:
+        scheme = urlsplit(url).scheme
+    except ValueError:
+        scheme = ""
+    if scheme not in ("redis", "rediss", "unix", *CLUSTER_SCHEMES):
+        raise StoreError(f"Redis URL {shown!r} must start with redis://, rediss://, unix:// or "
+                         "redis+cluster:// (rediss+cluster://)")
+    make = redis.Redis.from_url
+    if scheme in CLUSTER_SCHEMES:
+        make = cluster_client
     kwargs = {**client_options(retries), **redis_kwargs}
     if password is not None:
         kwargs["password"] = password
     if username is not None:
         kwargs["username"] = username
     try:
-        client = redis.Redis.from_url(url, **kwargs)
-        if embedded is not None:
-            client._forgetful_embedded = embedded  # keep the server alive while its client is
         # Probe without the retry budget: a wrong URL should fail in seconds, not half a minute.
-        probe = redis.Redis.from_url(url, **{**kwargs, **client_options(0)})
+        probe = make(url, **{**kwargs, **client_options(0)})
         try:
             probe.ping()
             check_no_eviction(probe, shown)
         finally:
             probe.close()
+        client = make(url, **kwargs)
+        if embedded is not None:
+            client._forgetful_embedded = embedded  # keep the server alive while its client is
     except AuthenticationError as e:
         _stop(embedded)
         raise StoreError(f"Redis at {shown} refused the credentials: {e}") from None
-    except redis.exceptions.ConnectionError as e:
+    except (redis.exceptions.ConnectionError, redis.exceptions.RedisClusterException) as e:
         _stop(embedded)
-        raise StoreError(f"cannot reach Redis at {shown}: {e}") from None
+        raise StoreError(f"cannot reach Redis at {shown}: {_one_line(e)}") from None
     except (ValueError, redis.exceptions.RedisError) as e:
         _stop(embedded)
         if isinstance(e, redis.exceptions.ResponseError) and "NOAUTH" in str(e):
@@ -362,6 +380,10 @@ def connect(url: str | None = None, *, password: str | None = None, username: st
         _stop(embedded)
         raise
     return client, embedded
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())
 
 
 def _stop(embedded: EmbeddedRedis | None) -> None:

@@ -59,6 +59,10 @@ SLOW = ["--env=pendulum", "--features=g", "--estimator=mlp-narrow", "--deletion=
         "--seed=0", "--actors=2", "--envs-per-actor=1", "--train-protocol=early-stopping", "--max-epochs=1",
         "--eval-contexts=2", "--eval-episodes=2", "--deployment-steps=200"]
 
+#: Steps of a round that a test interrupts: long enough (one environment copy per actor) that the
+#: interruption lands inside it.
+LONG_ROUND = 24000
+
 pytestmark = pytest.mark.slow
 
 
@@ -238,15 +242,26 @@ class Stack:
     def read_json(self, path: str) -> dict:
         return json.loads(self.head("cat", path, timeout=30).stdout)
 
+    def read_json_if(self, path: str) -> dict:
+        """The JSON file at ``path`` on the head, or {} while it does not exist."""
+        p = self.head("cat", path, timeout=30, check=False)
+        return json.loads(p.stdout) if p.returncode == 0 else {}
+
     def submit(self, sid: str, args: list[str]) -> None:
         self.head("ray", "job", "submit", "--address=http://127.0.0.1:8265", "--working-dir=/app",
                   f"--submission-id={sid}", "--no-wait", "--", "forgetful", "run", *args, timeout=120)
 
     def job_status(self, sid: str) -> str:
-        out = self.head("ray", "job", "status", "--address=http://127.0.0.1:8265", sid, timeout=60,
-                        check=False).stdout
-        m = re.findall(r"\b(PENDING|RUNNING|SUCCEEDED|FAILED|STOPPED)\b", out)
-        return m[-1] if m else "UNKNOWN"
+        p = self.head("python", "-c", "import sys; from ray.job_submission import JobSubmissionClient as C; "
+                      "print(C('http://127.0.0.1:8265').get_job_status(sys.argv[1]).value)", sid,
+                      timeout=60, check=False)
+        return p.stdout.strip().splitlines()[-1] if p.returncode == 0 and p.stdout.strip() else "UNKNOWN"
+
+    def actors(self, class_name: str) -> list[dict]:
+        """Every actor of that class Ray's state API knows (alive or dead), with its node id."""
+        out = self.head("ray", "list", "actors", "--format=json", "--limit=10000", "--detail",
+                        "--filter", f"class_name={class_name}", timeout=60).stdout
+        return json.loads(out)
 
     def wait_job(self, sid: str, timeout: float) -> str:
         deadline = time.monotonic() + timeout
@@ -314,14 +329,6 @@ def test_demo_run_on_two_workers_and_prometheus_has_every_panel(stack):
         res["robustness_gap"], res["baseline"]["robustness_gap"])
     assert all(r["collected_steps"] == 6000 for r in res["rounds"])
 
-    # Placement: actor -> Ray node id, recorded by the run from Ray's state API.
-    assert "placement" in res, "result.json has no 'placement' (actor -> Ray node id)"
-    nodes = json.loads(stack.head("ray", "list", "nodes", "--format=json", "--limit=100").stdout)
-    node_ids = {n["node_id"] for n in nodes}
-    rollout = {a: n for a, n in res["placement"].items() if "learner" not in a.lower()}
-    assert len(rollout) == 3 and set(rollout.values()) <= node_ids, (res["placement"], node_ids)
-    assert len(set(rollout.values())) >= 2, res["placement"]
-
     # Prometheus of the stack scraped the run (job forgetful) and Ray (job ray, every node).
     host, port = stack.published("prometheus", 9090)
     assert host == "127.0.0.1"
@@ -348,13 +355,27 @@ def test_demo_run_on_two_workers_and_prometheus_has_every_panel(stack):
     assert len(exprs) >= 10
     empty = []
     for e in exprs:
-        q = e.replace("$run_id", re.escape(run_id)).replace("$__rate_interval", "20s")
+        # As Grafana would substitute them (the run id has no regex metacharacter but ".").
+        q = e.replace("$run_id", run_id).replace("$__rate_interval", "20s")
         if not api("query_range", query=q, start=start, end=end, step=5)["result"]:
             empty.append(q)
     assert not empty, f"panels without a series: {empty}"
     ray_series = api("query_range", query='count by (instance) ({job="ray", __name__=~"ray_.+"})',
                      start=start, end=end, step=15)["result"]
     assert len(ray_series) >= 3, ray_series  # head and both workers
+
+    # Placement. Ray's state API (from the head): the demo's rollout actors (the only ones so far)
+    # ran on at least two nodes of the cluster; result.json records the same actor -> node map.
+    nodes = {n["node_id"] for n in json.loads(stack.head("ray", "list", "nodes", "--format=json",
+                                                         "--limit=100").stdout)}
+    assert len(nodes) == 3, nodes
+    seen = [a["node_id"] for a in stack.actors("RolloutWorker")]
+    assert len(seen) == 3 and set(seen) <= nodes and len(set(seen)) >= 2, seen
+    assert "placement" in res, "result.json has no 'placement' (actor -> Ray node id)"
+    rollout = {a: n for a, n in res["placement"].items() if "learner" not in a.lower()}
+    assert len(rollout) == 3 and set(rollout.values()) <= nodes, (res["placement"], nodes)
+    assert len(set(rollout.values())) >= 2, res["placement"]
+    assert sorted(rollout.values()) == sorted(seen), (res["placement"], seen)
 
 
 def test_redis_publishes_nothing_and_needs_its_password(stack):
@@ -372,11 +393,10 @@ def test_redis_publishes_nothing_and_needs_its_password(stack):
 
 def _worker_hosting_a_rollout_actor(stack) -> str:
     """The container id of a Ray worker that runs a live rollout actor (Ray's state API)."""
-    actors = json.loads(stack.head("ray", "list", "actors", "--format=json", "--limit=1000",
-                                   "--filter", "state=ALIVE").stdout)
+    actors = [a for a in stack.actors("RolloutWorker") if a["state"] == "ALIVE"]
     nodes = {n["node_id"]: n["node_ip"] for n in json.loads(
         stack.head("ray", "list", "nodes", "--format=json", "--limit=100").stdout)}
-    ips = {nodes[a["node_id"]] for a in actors if "RolloutWorker" in a.get("class_name", "")}
+    ips = {nodes[a["node_id"]] for a in actors}
     for i in (1, 2):
         cid = stack.container("ray-worker", i)
         ip = sh([stack.engine.docker, "inspect", "-f", "{{range .NetworkSettings.Networks}}{{.IPAddress}}{{end}}",
@@ -387,20 +407,27 @@ def _worker_hosting_a_rollout_actor(stack) -> str:
 
 
 def test_killed_worker_during_collection_run_completes_exactly(stack):
-    args = [*SLOW, "--rounds=2", "--samples-per-round=4000", "--run-id=kill", "--out=/results/kill"]
+    args = [*SLOW, "--rounds=2", f"--samples-per-round={LONG_ROUND}", "--run-id=kill", "--out=/results/kill"]
     stack.submit("kill", args)
     deadline = time.monotonic() + 300
+    while True:  # the rollout actors are up: pick a worker container that runs one
+        try:
+            victim = _worker_hosting_a_rollout_actor(stack)
+            break
+        except AssertionError:
+            assert stack.job_status("kill") in ("PENDING", "RUNNING"), stack.job_logs("kill")[-4000:]
+            assert time.monotonic() < deadline, "no rollout actor started on a worker"
+            time.sleep(1)
     while int(stack.redis_cli("ZCARD", "fg:{kill}:idx") or 0) == 0:  # round 1 is being collected
-        assert stack.job_status("kill") in ("PENDING", "RUNNING"), stack.job_logs("kill")[-4000:]
         assert time.monotonic() < deadline, "the run never wrote to the store"
-        time.sleep(1)
-    victim = _worker_hosting_a_rollout_actor(stack)
+        time.sleep(0.2)
     sh([stack.engine.docker, "kill", victim], 60)
+    assert not stack.read_json_if("/results/kill/state.json").get("completed_rounds"), "killed too late"
     status = stack.wait_job("kill", 600)
     logs = stack.job_logs("kill")
     assert status == "SUCCEEDED", logs[-5000:]
     res = stack.read_json("/results/kill/result.json")
-    assert [r["collected_steps"] for r in res["rounds"]] == [4000, 4000]
+    assert [r["collected_steps"] for r in res["rounds"]] == [LONG_ROUND, LONG_ROUND]
     held = 0
     for r in res["rounds"]:
         held += r["collected_trajectories"]
@@ -413,7 +440,7 @@ def test_killed_worker_during_collection_run_completes_exactly(stack):
 
 
 def test_down_then_up_resumes_from_the_redis_volume(stack):
-    args = [*SLOW, "--rounds=3", "--samples-per-round=2000", "--run-id=resume", "--out=/results/resume"]
+    args = [*SLOW, "--rounds=3", f"--samples-per-round={LONG_ROUND}", "--run-id=resume", "--out=/results/resume"]
     stack.submit("resume", args)
     deadline = time.monotonic() + 400
     while True:  # round 1 completed (state.json), round 2 under way
@@ -422,7 +449,7 @@ def test_down_then_up_resumes_from_the_redis_volume(stack):
             break
         assert stack.job_status("resume") in ("PENDING", "RUNNING"), stack.job_logs("resume")[-4000:]
         assert time.monotonic() < deadline, "round 1 never completed"
-        time.sleep(2)
+        time.sleep(0.5)
     before = json.loads(state.stdout)
     assert before["completed_rounds"] and len(before["completed_rounds"]) < 3
     held = stack.redis_cli("ZCARD", "fg:{resume}:idx")
@@ -437,7 +464,7 @@ def test_down_then_up_resumes_from_the_redis_volume(stack):
     assert status == "SUCCEEDED", stack.job_logs("resume-2")[-5000:]
     res = stack.read_json("/results/resume/result.json")
     assert [r["round"] for r in res["rounds"]] == [1, 2, 3]
-    assert all(r["collected_steps"] == 2000 for r in res["rounds"])
+    assert all(r["collected_steps"] == LONG_ROUND for r in res["rounds"])
     first = res["rounds"][0]
     kept = before["rounds"][0] if "rounds" in before else None
     if kept is not None:  # round 1 was not collected again: its report is the one from before `down`

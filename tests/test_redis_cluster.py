@@ -62,13 +62,7 @@ class Cluster:
             d = root / f"n{port}"
             d.mkdir()
             self.ports.append(port)
-            self.procs[port] = subprocess.Popen(
-                [REDIS_SERVER, "--port", str(port), "--bind", "127.0.0.1", "--dir", str(d),
-                 "--cluster-enabled", "yes", "--cluster-config-file", "nodes.conf",
-                 "--cluster-node-timeout", "2000", "--appendonly", "yes", "--appendfsync", "always",
-                 "--save", "", "--maxmemory-policy", "noeviction", "--requirepass", PASSWORD,
-                 "--masterauth", PASSWORD, "--logfile", str(d / "redis.log")],
-                stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True)
+            self.start(port)
         for port in self.ports:
             self._wait(lambda: redis.Redis(port=port, password=PASSWORD, socket_timeout=2).ping(), 15)
         r = subprocess.run([REDIS_CLI, "--cluster", "create", *[f"127.0.0.1:{p}" for p in self.ports],
@@ -76,9 +70,35 @@ class Cluster:
                            env={**os.environ, "REDISCLI_AUTH": PASSWORD}, capture_output=True, text=True,
                            timeout=60)
         assert r.returncode == 0, r.stdout + r.stderr
+        self.wait_ok(30)
+
+    def start(self, port: int) -> None:
+        """Start (or restart, from its nodes.conf and AOF) the node on ``port``."""
+        d = self.root / f"n{port}"
+        self.procs[port] = subprocess.Popen(
+            [REDIS_SERVER, "--port", str(port), "--bind", "127.0.0.1", "--dir", str(d),
+             "--cluster-enabled", "yes", "--cluster-config-file", "nodes.conf",
+             "--cluster-node-timeout", "2000", "--appendonly", "yes", "--appendfsync", "always",
+             "--save", "", "--maxmemory-policy", "noeviction", "--requirepass", PASSWORD,
+             "--masterauth", PASSWORD, "--logfile", str(d / "redis.log")],
+            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True)
+
+    def replicas_of(self, master: int, timeout: float = 60) -> list[int]:
+        """Ports of the replicas in sync with ``master`` (waits for at least one)."""
+        c = redis.Redis(port=master, password=PASSWORD)
+        deadline = time.monotonic() + timeout
+        while True:
+            info = c.info("replication")
+            online = [int(v["port"]) for k, v in info.items()
+                      if k.startswith("slave") and isinstance(v, dict) and v.get("state") == "online"]
+            if online or time.monotonic() > deadline:
+                return online
+            time.sleep(0.5)
+
+    def wait_ok(self, timeout: float = 60) -> None:
         for port in self.ports:
             self._wait(lambda: b"cluster_state:ok" in redis.Redis(port=port, password=PASSWORD).execute_command(
-                "CLUSTER", "INFO"), 30)
+                "CLUSTER", "INFO"), timeout)
 
     @staticmethod
     def _wait(probe, timeout: float) -> None:
@@ -227,6 +247,8 @@ def test_master_killed_mid_collection_fails_over_and_loses_nothing(cluster, ray_
             proc.wait(10)
     new_master = cluster.master_of(key)
     assert new_master != master and new_master in cluster.ports
+    cluster.start(master)  # back, as the new master's replica
+    assert master in cluster.replicas_of(new_master)
     assert "Traceback" not in stderr, stderr[-4000:]
     if proc.returncode != 0:  # stopped: one line naming how to continue, then the resume finishes
         last = stderr.strip().splitlines()[-1]
@@ -235,6 +257,50 @@ def test_master_killed_mid_collection_fails_over_and_loses_nothing(cluster, ray_
         assert p.returncode == 0, p.stderr[-4000:]
     result = json.loads((out / "result.json").read_text())
     _check_exact(result, _stats(cluster, "cluster-b", tmp_path), cfg)
+
+
+def test_slot_without_master_stops_in_one_line_then_resume_finishes(cluster, ray_cluster, tmp_path):
+    """The master of the run's slot and its replica both SIGKILLed during a collection: no
+    failover is possible, so the run waits ($FORGETFUL_REDIS_WAIT_S), then stops with one line
+    naming the resume command. Both nodes started again (AOF, appendfsync always), the resume
+    finishes with exact budgets and deletions."""
+    cfg = tiny(run_id="cluster-c", rounds=2, samples_per_round=3000)
+    out = tmp_path / "out"
+    key = "fg:{cluster-c}:idx"
+    master = cluster.master_of(key)
+    replicas = cluster.replicas_of(master)
+    assert replicas, "the slot's master has no replica"
+    env = {**_env(tmp_path), "FORGETFUL_REDIS_WAIT_S": "8"}
+    proc = subprocess.Popen([sys.executable, "-m", "forgetful.cli", "run", *tiny_cli_args(cfg), "--redis",
+                             cluster.url, "--out", str(out), "--quiet", *_ray_address()], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        c = redis.Redis(port=master, password=PASSWORD)
+        deadline = time.monotonic() + RUN_TIMEOUT_S
+        while c.zcard(key) == 0:
+            assert proc.poll() is None, proc.communicate()[1][-3000:]
+            assert time.monotonic() < deadline, "the run never wrote to the store"
+            time.sleep(0.05)
+        for port in (*replicas, master):
+            cluster.kill(port)
+        _, stderr = proc.communicate(timeout=RUN_TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        for port in (master, *replicas):
+            if cluster.procs[port].poll() is not None:
+                cluster.start(port)
+    # Exit 2 with one line naming the resume command: the CLI's refusal, not a crash (the
+    # actors' failed calls that Ray printed on the way are above it).
+    last = stderr.strip().splitlines()[-1]
+    assert proc.returncode == 2, stderr[-4000:]
+    assert last.startswith("error: ") and f"forgetful run --resume {out}" in last, stderr[-3000:]
+    cluster.wait_ok()
+    p = _run(["run", "--resume", str(out), "--redis", cluster.url, "--quiet", *_ray_address()], tmp_path)
+    assert p.returncode == 0, p.stderr[-4000:]
+    result = json.loads((out / "result.json").read_text())
+    _check_exact(result, _stats(cluster, "cluster-c", tmp_path), cfg)
 
 
 def test_unreachable_cluster_url_is_one_line_exit_2(tmp_path):

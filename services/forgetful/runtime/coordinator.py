@@ -544,7 +544,8 @@ def _kind(e: BaseException) -> str:
     if isinstance(e, redis.exceptions.OutOfMemoryError) or "OOM command not allowed" in text \
             or "out of memory" in text:
         return "oom"
-    if isinstance(e, (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)):
+    if isinstance(e, (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError,
+                      redis.exceptions.ClusterDownError)):  # a Redis Cluster slot without a master
         return "redis"
     if isinstance(e, (RayActorError, GetTimeoutError)):
         return "actor"
@@ -619,7 +620,7 @@ class _FaultGuard:
         """Block until Redis answers a PING again; ForgetfulError after ``wait_s`` seconds."""
         import redis
 
-        from ..store.server import client_options
+        from ..store.server import client_options, open_client
 
         deadline = time.monotonic() + self.wait_s
         delay, n = 0.25, 0
@@ -627,8 +628,7 @@ class _FaultGuard:
             n += 1
             self.round_faults["redis_waits"] += 1
             try:
-                c = redis.Redis.from_url(self.redis_url, **client_options(0),
-                                         **self._auth())
+                c = open_client(self.redis_url, **client_options(0), **self._auth())  # a cluster URL too
                 try:
                     c.ping()
                     log.warning("%s: Redis at %s answers again (after %d checks)", where, self.shown, n)

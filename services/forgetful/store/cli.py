@@ -14,7 +14,8 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help="Inspect the 
 @app.command("stats")
 def stats_cmd(
     redis_url: str = typer.Option(None, "--redis", envvar="FORGETFUL_REDIS_URL", show_envvar=True,
-                                  help="Redis URL (redis://, rediss://, unix://); none: a new, empty embedded server."),
+                                  help="Redis URL (redis://, rediss://, unix://, redis+cluster://host:port,...); none: a new, empty "
+                                  "embedded server."),
     run: str = typer.Option(None, "--run", help="Only this run id."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
 ) -> None:

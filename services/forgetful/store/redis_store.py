@@ -40,7 +40,7 @@ from redis.exceptions import NoScriptError, OutOfMemoryError, ResponseError
 
 from . import lua
 from .cluster import MOVED_ERRORS as CLUSTER_RETRY
-from .cluster import is_cluster, node_client, refresh
+from .cluster import is_cluster, masters, node_client, refresh
 from .deletion import Deletion, RoundDeletion, matched_count, sample_positions, seed_words
 from .errors import CorruptEntry, SchemaError, StoreError
 from .server import check_no_eviction
@@ -628,8 +628,11 @@ def _check_round(round: object) -> None:
 
 
 def server_memory(client: redis.Redis) -> int | None:
-    """``used_memory`` of the server in bytes, or None where INFO is not permitted."""
+    """``used_memory`` of the server in bytes (of a cluster: summed over its masters), or None
+    where INFO is not permitted."""
     try:
+        if is_cluster(client):
+            return sum(int(m.info("memory").get("used_memory")) for m in masters(client))
         return int(client.info("memory").get("used_memory"))
     except (redis.exceptions.ResponseError, TypeError, ValueError):
         return None

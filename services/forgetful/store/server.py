@@ -316,6 +316,18 @@ def check_no_eviction(client: redis.Redis, where: str = "the server") -> None:
                          "or 'maxmemory-policy noeviction' in redis.conf)")
 
 
+def open_client(url: str, **kwargs) -> redis.Redis:
+    """An unchecked redis-py client for ``url``: ``redis.Redis.from_url``, or the cluster client
+    for a ``redis+cluster://`` URL. A cluster none of whose seed nodes answers raises
+    ``redis.exceptions.ConnectionError`` (as a single unreachable server's first command does)."""
+    if urlsplit(url).scheme not in CLUSTER_SCHEMES:
+        return redis.Redis.from_url(url, **kwargs)
+    try:
+        return cluster_client(url, **kwargs)
+    except redis.exceptions.RedisClusterException as e:
+        raise redis.exceptions.ConnectionError(_one_line(e)) from e
+
+
 def connect(url: str | None = None, *, password: str | None = None, username: str | None = None,
             retries: int = 10, embedded_options: dict | None = None,
             **redis_kwargs) -> tuple[redis.Redis, EmbeddedRedis | None]:

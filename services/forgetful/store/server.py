@@ -29,10 +29,14 @@ from redis.exceptions import AuthenticationError, NoPermissionError, ResponseErr
 from redis.retry import Retry
 
 from .cluster import SCHEMES as CLUSTER_SCHEMES
-from .cluster import cluster_client
+from .cluster import cluster_client, is_cluster, masters
 from .errors import StoreError
 
 log = logging.getLogger("forgetful.store")
+
+#: A Redis Cluster none of whose seed nodes answers (redis-py 8; before, its parent class).
+_CLUSTER_UNREACHABLE = getattr(redis.exceptions, "RedisClusterUnreachableError",
+                               redis.exceptions.RedisClusterException)
 
 #: Environment variable read when no URL is given.
 URL_ENV = "FORGETFUL_REDIS_URL"
@@ -302,8 +306,6 @@ def check_no_eviction(client: redis.Redis, where: str = "the server") -> None:
     """Refuse a server that may evict keys: the store is the experiment's record, not a cache.
 
     On a Redis Cluster every master is checked (any of them may come to hold a run's slot)."""
-    from .cluster import is_cluster, masters
-
     if is_cluster(client):
         for node in masters(client):
             kw = node.connection_pool.connection_kwargs
@@ -324,7 +326,7 @@ def open_client(url: str, **kwargs) -> redis.Redis:
         return redis.Redis.from_url(url, **kwargs)
     try:
         return cluster_client(url, **kwargs)
-    except redis.exceptions.RedisClusterException as e:
+    except _CLUSTER_UNREACHABLE as e:
         raise redis.exceptions.ConnectionError(_one_line(e)) from e
 
 
@@ -379,9 +381,11 @@ def connect(url: str | None = None, *, password: str | None = None, username: st
     except AuthenticationError as e:
         _stop(embedded)
         raise StoreError(f"Redis at {shown} refused the credentials: {e}") from None
-    except (redis.exceptions.ConnectionError, redis.exceptions.RedisClusterException) as e:
+    except (redis.exceptions.ConnectionError, _CLUSTER_UNREACHABLE) as e:
         _stop(embedded)
         raise StoreError(f"cannot reach Redis at {shown}: {_one_line(e)}") from None
+    except redis.exceptions.RedisClusterException as e:  # e.g. not a cluster, wrong password, slots uncovered
+        raise StoreError(f"Redis Cluster at {shown} cannot be used: {_one_line(e)}") from None
     except (ValueError, redis.exceptions.RedisError) as e:
         _stop(embedded)
         if isinstance(e, redis.exceptions.ResponseError) and "NOAUTH" in str(e):

@@ -465,10 +465,11 @@ def test_down_then_up_resumes_from_the_redis_volume(stack):
     res = stack.read_json("/results/resume/result.json")
     assert [r["round"] for r in res["rounds"]] == [1, 2, 3]
     assert all(r["collected_steps"] == LONG_ROUND for r in res["rounds"])
-    first = res["rounds"][0]
-    kept = before["rounds"][0] if "rounds" in before else None
-    if kept is not None:  # round 1 was not collected again: its report is the one from before `down`
-        assert first["collected_trajectories"] == kept["collected_trajectories"]
+    # Round 1 was not collected or trained again: its report is the one saved before `down`.
+    first, kept = res["rounds"][0], before["rounds"][0]
+    for k in ("collected_trajectories", "collected_steps", "store_trajectories", "deleted_trajectories",
+              "train_loss", "seconds"):
+        assert first[k] == kept[k], (k, first[k], kept[k])
 
 
 def test_up_without_env_fails_at_once_naming_the_missing_variable(tmp_path):

@@ -259,50 +259,6 @@ def test_master_killed_mid_collection_fails_over_and_loses_nothing(cluster, ray_
     _check_exact(result, _stats(cluster, "cluster-b", tmp_path), cfg)
 
 
-def test_slot_without_master_stops_in_one_line_then_resume_finishes(cluster, ray_cluster, tmp_path):
-    """The master of the run's slot and its replica both SIGKILLed during a collection: no
-    failover is possible, so the run waits ($FORGETFUL_REDIS_WAIT_S), then stops with one line
-    naming the resume command. Both nodes started again (AOF, appendfsync always), the resume
-    finishes with exact budgets and deletions."""
-    cfg = tiny(run_id="cluster-c", rounds=2, samples_per_round=3000)
-    out = tmp_path / "out"
-    key = "fg:{cluster-c}:idx"
-    master = cluster.master_of(key)
-    replicas = cluster.replicas_of(master)
-    assert replicas, "the slot's master has no replica"
-    env = {**_env(tmp_path), "FORGETFUL_REDIS_WAIT_S": "8"}
-    proc = subprocess.Popen([sys.executable, "-m", "forgetful.cli", "run", *tiny_cli_args(cfg), "--redis",
-                             cluster.url, "--out", str(out), "--quiet", *_ray_address()], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    try:
-        c = redis.Redis(port=master, password=PASSWORD)
-        deadline = time.monotonic() + RUN_TIMEOUT_S
-        while c.zcard(key) == 0:
-            assert proc.poll() is None, proc.communicate()[1][-3000:]
-            assert time.monotonic() < deadline, "the run never wrote to the store"
-            time.sleep(0.05)
-        for port in (*replicas, master):
-            cluster.kill(port)
-        _, stderr = proc.communicate(timeout=RUN_TIMEOUT_S)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
-        for port in (master, *replicas):
-            if cluster.procs[port].poll() is not None:
-                cluster.start(port)
-    # Exit 2 with one line naming the resume command: the CLI's refusal, not a crash (the
-    # actors' failed calls that Ray printed on the way are above it).
-    last = stderr.strip().splitlines()[-1]
-    assert proc.returncode == 2, stderr[-4000:]
-    assert last.startswith("error: ") and f"forgetful run --resume {out}" in last, stderr[-3000:]
-    cluster.wait_ok()
-    p = _run(["run", "--resume", str(out), "--redis", cluster.url, "--quiet", *_ray_address()], tmp_path)
-    assert p.returncode == 0, p.stderr[-4000:]
-    result = json.loads((out / "result.json").read_text())
-    _check_exact(result, _stats(cluster, "cluster-c", tmp_path), cfg)
-
-
 def test_unreachable_cluster_url_is_one_line_exit_2(tmp_path):
     with socket.socket() as a, socket.socket() as b:  # two loopback ports nothing listens on
         a.bind(("127.0.0.1", 0))

@@ -74,8 +74,9 @@ def classify(e: BaseException) -> str:
     if isinstance(e, redis.exceptions.OutOfMemoryError) or "OOM command not allowed" in text \
             or "out of memory" in text:
         return "oom"
-    if isinstance(e, (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError,
-                      redis.exceptions.ClusterDownError)):  # a Redis Cluster slot without a master
+    from ..store.cluster import OUTAGE_ERRORS  # a Redis Cluster slot without a master
+
+    if isinstance(e, (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError, *OUTAGE_ERRORS)):
         return "redis"
     if isinstance(e, (RayActorError, GetTimeoutError)):
         return "actor"

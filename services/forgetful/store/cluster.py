@@ -34,6 +34,13 @@ MOVED_ERRORS = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError,
                 redis.exceptions.AskError, redis.exceptions.TryAgainError, redis.exceptions.ClusterDownError)
 
 
+#: What redis-py's cluster client raises when a slot has no reachable master (beyond its own
+#: retries): a Redis outage to wait out, like a ConnectionError of a single server.
+OUTAGE_ERRORS = tuple(getattr(redis.exceptions, n) for n in
+                      ("ClusterDownError", "RedisClusterUnreachableError", "SlotNotCoveredError")
+                      if hasattr(redis.exceptions, n))
+
+
 def is_cluster_url(url: str) -> bool:
     return urlsplit(url).scheme in SCHEMES
 

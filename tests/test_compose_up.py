@@ -418,11 +418,11 @@ def test_killed_worker_during_collection_run_completes_exactly(stack):
             assert stack.job_status("kill") in ("PENDING", "RUNNING"), stack.job_logs("kill")[-4000:]
             assert time.monotonic() < deadline, "no rollout actor started on a worker"
             time.sleep(1)
-    while int(stack.redis_cli("ZCARD", "fg:{kill}:idx") or 0) == 0:  # round 1 is being collected
-        assert time.monotonic() < deadline, "the run never wrote to the store"
-        time.sleep(0.2)
+    while "round 1/2: collect" not in stack.job_logs("kill"):  # the driver's progress line
+        assert time.monotonic() < deadline, "round 1's collection never started"
+        time.sleep(0.5)
+    assert not stack.read_json_if("/results/kill/state.json").get("completed_rounds"), "round 1 ended already"
     sh([stack.engine.docker, "kill", victim], 60)
-    assert not stack.read_json_if("/results/kill/state.json").get("completed_rounds"), "killed too late"
     status = stack.wait_job("kill", 600)
     logs = stack.job_logs("kill")
     assert status == "SUCCEEDED", logs[-5000:]

@@ -86,7 +86,7 @@ class RoundLoop:
         td = time.perf_counter() - t2
         metrics.trajectories_deleted(dl.deleted)
         metrics.store_composition(guard.call(r, "delete", self.store.count_by_round))
-        now = guard.pids()
+        now = guard.call(r, "delete", guard.pids)  # an actor Ray is restarting (its node died) answers late
         restarted = sum(1 for h, p in now.items() if h in self._pids and self._pids[h] != p)
         self._pids = now
         phases = {"collect": c.seconds, "train": tt - t.publish_seconds, "publish": t.publish_seconds, "delete": td}

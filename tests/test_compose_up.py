@@ -62,6 +62,9 @@ SLOW = ["--env=pendulum", "--features=g", "--estimator=mlp-narrow", "--deletion=
 #: Steps of a round that a test interrupts: long enough (one environment copy per actor) that the
 #: interruption lands inside it.
 LONG_ROUND = 24000
+#: The round a Ray worker is killed in: about 25 s of collection here (4000 steps/s measured with
+#: 2 actors), so that the kill lands inside it, not between phases.
+KILL_ROUND = 100000
 
 pytestmark = pytest.mark.slow
 
@@ -261,7 +264,7 @@ class Stack:
         """Every actor of that class Ray's state API knows (alive or dead), with its node id."""
         out = self.head("ray", "list", "actors", "--format=json", "--limit=10000", "--detail",
                         "--filter", f"class_name={class_name}", timeout=60).stdout
-        return json.loads(out)
+        return [] if out.startswith("No resource") else json.loads(out)  # Ray's answer for none
 
     def wait_job(self, sid: str, timeout: float) -> str:
         deadline = time.monotonic() + timeout
@@ -407,7 +410,7 @@ def _worker_hosting_a_rollout_actor(stack) -> str:
 
 
 def test_killed_worker_during_collection_run_completes_exactly(stack):
-    args = [*SLOW, "--rounds=2", f"--samples-per-round={LONG_ROUND}", "--run-id=kill", "--out=/results/kill"]
+    args = [*SLOW, "--rounds=2", f"--samples-per-round={KILL_ROUND}", "--run-id=kill", "--out=/results/kill"]
     stack.submit("kill", args)
     deadline = time.monotonic() + 300
     while True:  # the rollout actors are up: pick a worker container that runs one
@@ -427,7 +430,7 @@ def test_killed_worker_during_collection_run_completes_exactly(stack):
     logs = stack.job_logs("kill")
     assert status == "SUCCEEDED", logs[-5000:]
     res = stack.read_json("/results/kill/result.json")
-    assert [r["collected_steps"] for r in res["rounds"]] == [LONG_ROUND, LONG_ROUND]
+    assert [r["collected_steps"] for r in res["rounds"]] == [KILL_ROUND, KILL_ROUND]
     held = 0
     for r in res["rounds"]:
         held += r["collected_trajectories"]

@@ -74,7 +74,9 @@ def classify(e: BaseException) -> str:
     if isinstance(e, redis.exceptions.OutOfMemoryError) or "OOM command not allowed" in text \
             or "out of memory" in text:
         return "oom"
-    if isinstance(e, (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)):
+    from ..store.cluster import OUTAGE_ERRORS  # a Redis Cluster slot without a master
+
+    if isinstance(e, (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError, *OUTAGE_ERRORS)):
         return "redis"
     if isinstance(e, (RayActorError, GetTimeoutError)):
         return "actor"
@@ -195,7 +197,7 @@ class FaultGuard:
         import redis
         from redis.backoff import ExponentialBackoff
 
-        from ..store.server import PASSWORD_ENV, client_options
+        from ..store.server import PASSWORD_ENV, client_options, open_client
 
         pw = os.environ.get(PASSWORD_ENV)
         auth = {"password": pw} if pw and "@" not in self.redis_url else {}
@@ -207,7 +209,7 @@ class FaultGuard:
             n += 1
             self.round_faults["redis_waits"] += 1
             try:
-                c = redis.Redis.from_url(self.redis_url, **client_options(0), **auth)
+                c = open_client(self.redis_url, **client_options(0), **auth)  # a cluster URL too
                 try:
                     c.ping()
                     log.warning("%s: Redis at %s answers again (after %d checks)", where, self.shown, n)

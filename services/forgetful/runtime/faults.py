@@ -42,6 +42,7 @@ class FaultPolicy:
         max_replacements: replacements of dead actors in one run (beyond Ray's own restarts).
         actor_restarts: Ray's ``max_restarts`` and ``max_task_retries`` of every actor.
         redis_wait_s: how long, in all, one phase waits for an unreachable Redis to come back.
+        start_timeout_s: how long a replacement actor may take to be placed and start.
     """
 
     phase_attempts: int = 4
@@ -49,6 +50,7 @@ class FaultPolicy:
     max_replacements: int = 4
     actor_restarts: int = 3
     redis_wait_s: float = 120.0
+    start_timeout_s: float = 300.0
 
 
 def one_line(text) -> str:
@@ -129,14 +131,19 @@ class Actors:
         except (RayActorError, GetTimeoutError):
             return False
 
-    def kill(self) -> None:
+    @staticmethod
+    def stop(handle) -> None:
+        """Kill one actor for good (no restart), whatever state it is in."""
         import ray
 
+        try:
+            ray.kill(handle, no_restart=True)
+        except Exception as e:  # noqa: BLE001 - a dead or unreachable actor: nothing left to stop
+            log.warning("could not stop actor %s: %s", handle, one_line(e))
+
+    def kill(self) -> None:
         for h in (*self.workers, self.learner):
-            try:
-                ray.kill(h)
-            except Exception as e:  # noqa: BLE001 - on the way out (the cluster may be gone): say so, go on
-                log.warning("could not stop actor %s: %s", h, one_line(e))
+            self.stop(h)
 
 
 class FaultGuard:
@@ -227,17 +234,31 @@ class FaultGuard:
                 time.sleep(min(backoff.compute(n - 1), max(left, 0.0)))
 
     def replace_dead(self, where: str) -> None:
-        """Replace every actor that no longer answers (bounded per run)."""
+        """Replace every actor that no longer answers (bounded per run).
+
+        The old actor is killed for good first: after its node died, Ray may still hold a restart
+        of it pending, which would wait for the same CPUs as its replacement (on a cluster that
+        has lost a node, neither would ever be placed). A replacement that cannot be placed within
+        ``start_timeout_s`` stops the run with one line."""
         import ray
+        from ray.exceptions import GetTimeoutError
 
         a = self.actors
         for i, w in enumerate(a.workers):
             if not a.alive(w):
                 self._count_replacement(where, f"rollout actor {i}")
+                a.stop(w)
                 a.workers[i] = a.new_worker(i)
-                ray.get(a.workers[i].ready.remote())
+                try:
+                    ray.get(a.workers[i].ready.remote(), timeout=self.policy.start_timeout_s)
+                except GetTimeoutError:
+                    raise ForgetfulError(
+                        f"{where}: the replacement of rollout actor {i} was not placed within "
+                        f"{self.policy.start_timeout_s:g} s (the cluster lacks free CPUs); add a node, then "
+                        f"forgetful run --resume {self.out}") from None
         if not a.alive(a.learner):
             self._count_replacement(where, "learner")
+            a.stop(a.learner)
             a.learner = a.new_learner()
 
     def _count_replacement(self, where: str, what: str) -> None:

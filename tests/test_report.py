@@ -328,7 +328,10 @@ def test_docs_results_tables_match_the_report() -> None:
     mine = set(md.splitlines())
     rows = [line for line in doc.splitlines() if line.startswith("| ") and " | early-stopping | " in line]
     assert len(rows) >= 3 * 4
-    for line in rows:
+    claims = [line for line in doc.splitlines() if line.startswith(("| deletion (best alpha", "| stale deletion",
+                                                                    "| uniform deletion"))]
+    assert len(claims) >= 4 + 3  # the four estimators' deletion claims, the strategy claims
+    for line in rows + claims:
         assert line in mine, line
     # three cells named outright: a held-out verdict, a pooled interval, a strategy difference
     cells = [("| pendulum (g,l) | early-stopping | lstm | 0.8 | 0.8 |", "+0.605 [+0.043, +1.167] | hurts"),

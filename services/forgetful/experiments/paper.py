@@ -1,6 +1,6 @@
 """Our cells beside the paper's: its published numbers, and each of its claims checked against ours.
 
-One job: hold the figures of the paper's result tables (``../shared/paper``, Section "Experiments":
+One job: hold the figures of the paper's result tables (``../shared/paper``, Section V "Simulation Results":
 the robustness-gap table, the alpha table for UP(lstm), the effect-of-deletion table and the
 deletion-strategies table) and put the report's own cells next to them, in the paper's units (its
 robustness gap, mean ± std over 5 seeds), then state each claim of the paper as

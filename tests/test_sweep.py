@@ -150,6 +150,11 @@ def test_sweep_runs_in_parallel_survives_sigterm_and_resumes(tmp_path, ray_tmp) 
     assert len(after) == 3
     assert all(after[k] == v for k, v in first.items())  # not rerun
     assert f"{len(first)} already finished" in log2.replace("\n", " ")
+    use = json.loads((out / "sweep.json").read_text())["utilisation"]  # this invocation's use of the cores
+    assert use["cores"] >= 1 and use["parallel"] == 2 and use["wall_seconds"] > 0
+    assert use["tree_cpu_seconds"] > 0 and 0 < use["tree_core_share"] <= 1.05
+    assert 0 < use["slot_share"] <= 1.0 and 0 <= use["machine_busy_share"] <= 1.0
+    assert "cores: the sweep's processes used" in log2
 
     # 3) a run whose result is lost but whose rounds are all in state.json and in the sweep's Redis
     # (reloaded from its AOF in DIR/redis) resumes after its last round: only evaluation is redone.
@@ -166,6 +171,20 @@ def test_sweep_runs_in_parallel_survives_sigterm_and_resumes(tmp_path, ray_tmp) 
     res_after = json.loads((out / "runs" / victim / "result.json").read_text())
     assert res_after["rounds"] == res_before["rounds"]
     assert res_after["robustness_gap"]["mean"] == pytest.approx(res_before["robustness_gap"]["mean"])
+
+
+def test_cpu_sampler_counts_a_childs_cpu_time_and_keeps_it_after_it_exits() -> None:
+    from forgetful.experiments.utilisation import CpuSampler
+
+    burn = "import time\nt = time.process_time()\nwhile time.process_time() - t < 1.5: pass\n"
+    with CpuSampler(interval_s=0.2) as cpu:
+        child = subprocess.Popen([sys.executable, "-c", burn])
+        child.wait(timeout=60)
+        time.sleep(0.3)  # the child is gone: its last sample must still count
+    use = cpu.summary()
+    # The child burnt 1.5 s of CPU (plus its start-up); the sampler misses at most its last 0.2 s.
+    assert 1.2 <= use["tree_cpu_seconds"] <= use["wall_seconds"] * use["cores"] + 0.5, use
+    assert 0 < use["tree_core_share"] <= 1.0
 
 
 def test_estimate_prints_a_time_per_phase_and_runs_nothing(tmp_path) -> None:

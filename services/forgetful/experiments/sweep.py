@@ -62,6 +62,7 @@ from ..runtime.options import command
 from ..runtime.reports import RESULT_FILE
 from ..runtime.services import ServiceOptions, Services
 from ..runtime.state import STATE_FILE, RunState
+from .utilisation import CpuSampler
 
 #: Top-level keys of a sweep file.
 SWEEP_KEYS = ("name", "parallel", "settings", "grid")
@@ -416,6 +417,7 @@ class Sweep:
                          f"{sum((r.dir / STATE_FILE).exists() for r in pending)} to resume, "
                          f"{self.parallel} at once -> {out}")
         interrupted = False
+        self.utilisation: dict = {}
         try:
             if pending:
                 per_run = max(r.cfg.actors for r in self.runs) + 1  # rollout actors + the learner
@@ -425,12 +427,14 @@ class Sweep:
                 opts = ServiceOptions(redis=self.opt.redis, redis_dir=out / "redis",
                                       ray_address=self.opt.ray_address, ray=not self.opt.ray_address,
                                       num_cpus=max(os.cpu_count() or 1, self.parallel * per_run))
-                with Services(opts) as svc:
+                with CpuSampler() as cpu, Services(opts) as svc:
                     self._redis_url, self._ray_address = svc.redis_url, svc.ray_address
                     try:
                         self._run_all(pending)
                     finally:
                         self._stop_children()  # before the services they use go
+                        cpu.stop()
+                        self.utilisation = self._utilisation(cpu.summary())
         except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM/SIGHUP (services.Interrupted)
             interrupted = True
             self.console.log(f"sweep interrupted ({e or 'SIGINT'}): stopping running runs; run the same command "
@@ -464,6 +468,19 @@ class Sweep:
         if not self.console.is_terminal:
             self.console.line()
 
+    def _utilisation(self, cpu: dict) -> dict:
+        """This invocation's use of the cores (``utilisation`` in sweep.json; see utilisation.py),
+        plus ``slot_share``: the share of ``parallel x wall`` that a run occupied a slot."""
+        if not cpu:
+            return {}
+        ran = sum(r.seconds for r in self.runs if r.state in ("done", "failed", "interrupted") and r.started)
+        cpu["parallel"] = self.parallel
+        cpu["slot_share"] = round(ran / (cpu["wall_seconds"] * self.parallel), 3) if cpu["wall_seconds"] else 0.0
+        self.console.log(f"cores: the sweep's processes used {cpu['tree_core_share']:.0%} of {cpu['cores']} cores "
+                         f"over {cpu['wall_seconds']:.0f} s (the machine was busy {cpu['machine_busy_share']:.0%}); "
+                         f"runs filled {cpu['slot_share']:.0%} of {self.parallel} slots")
+        return cpu
+
     def _stop_children(self) -> None:
         live = [r for r in self.runs if r.state == "running" and r.proc is not None]
         for r in live:
@@ -483,7 +500,7 @@ class Sweep:
     def _write_status(self, summary: SweepSummary) -> None:
         data = {"name": self.spec.name, "source": self.spec.source, "total": summary.total,
                 "finished_now": summary.done, "skipped": summary.skipped, "failed": summary.failed,
-                "interrupted": summary.interrupted,
+                "interrupted": summary.interrupted, "utilisation": self.utilisation,
                 "runs": [{"run_id": r.cfg.run_id, "state": r.state, "started": r.started or None,
                           "seconds": round(r.seconds, 1), "message": r.message} for r in self.runs]}
         tmp = self.opt.out / "sweep.json.tmp"

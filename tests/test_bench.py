@@ -35,6 +35,11 @@ def test_bench_all_quick_reports_positive_figures(tmp_path) -> None:
     for k in ("steps_per_second", "physics_only_steps_per_second_1", "physics_ceiling_ratio_vs_naive_2",
               "physics_networks_ceiling_ratio_vs_naive_2"):
         assert hc[k] > 0, (k, hc[k])
+    # the 1-actor-vs-ceiling and 2-vs-1 figures are medians of paired repetitions (1 in --quick)
+    pen = res["rollout"]["per_env"]["pendulum"]
+    assert pen["paired_reps"] == 1 and len(pen["ratio_1_actor_vs_ceiling_reps"]) == 1
+    assert pen["ratio_1_actor_vs_ceiling"] == pen["ratio_1_actor_vs_ceiling_reps"][0] > 0
+    assert pen["scaling_2_vs_1"] > 0 and len(pen["scaling_2_vs_1_reps"]) == 1
     # a ceiling is a ratio in (0, 1): raw_time / (raw_time + network_time)
     for k in ("ceiling_ratio_vs_raw", "matmul_ceiling_ratio_vs_raw"):
         assert 0 < res["rollout"][k] < 1, (k, res["rollout"][k])

@@ -287,6 +287,10 @@ def _naive_steps(pol, ident, env: str, seconds: float, warmup: int = 200) -> flo
     return rate
 
 
+#: repetitions of the paired rollout-vs-ceiling measurement in a full ``bench rollout`` (quick: 1)
+ROLLOUT_REPS = 5
+
+
 def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJOCO_ENV),
                   arch: str = "mlp-narrow") -> dict:
     import ray
@@ -316,16 +320,15 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                 pol, client, store, ident, cfgs = _setup_run(env, feats, arch, pdir, server.url, f"bench-{env}",
                                                              num_envs)
                 res: dict = {"features": list(feats), "num_envs_per_actor": num_envs, "budget": budget}
-                # (a) raw random-action stepping, same layout: 1 process, and 2 processes in parallel
+                # (a) raw random-action stepping, same layout: 2 processes in parallel (1 process:
+                # in the paired repetitions below)
                 secs = 1.0 if quick else 3.0
-                res["raw_steps_per_second_1"] = _raw_steps(env, num_envs, secs)
                 if env == "pendulum":  # gymnasium's Pendulum copies stepped one by one, for comparison
                     res["raw_gymnasium_copies_steps_per_second_1"] = _raw_steps(env, num_envs, secs,
                                                                                 gymnasium_copies=True)
                 res["raw_steps_per_second_2"] = _raw_two_processes(env, num_envs, secs)
-                # the networks alone (policy + estimator on the same batch, no env, no store), and
-                # their matrix products alone (the arithmetic floor of acting)
-                res["inference_only_steps_per_second_1"] = _inference_steps(pol, ident, num_envs, budget)
+                # the networks' matrix products alone (the arithmetic floor of acting; the networks
+                # as called, policy + estimator on the same batch: in the paired repetitions below)
                 layers = _linear_layers(pol, ident)
                 if layers is not None:
                     res["matmul_only_steps_per_second_1"] = _matmul_steps(layers, num_envs, secs)
@@ -335,20 +338,41 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                     res["physics_only_steps_per_second_1"] = physics
                 # (b) naive loop
                 res["naive_steps_per_second"] = _naive_steps(pol, ident, env, secs)
-                # the real rollout actors (round 2: estimator of version 1 in the loop)
+                # The real rollout actors (an estimator version in the loop), 1 then 2 of them,
+                # alternated with the ceiling's two parts (raw stepping, the networks alone) in
+                # ROLLOUT_REPS repetitions: each repetition gives its own 1-actor-vs-ceiling and
+                # 2-vs-1 ratios, from windows seconds apart, and the headline figures are their
+                # medians (on these shared cores one unpaired window can land in a burst of load).
                 Remote = ray.remote(num_cpus=1)(RolloutWorker)
                 train_ctx = pol.train_contexts().values
-                for k in (1, 2):
-                    actors = [Remote.remote(c, server.url, train_ctx) for c in cfgs[:k]]
-                    ray.get([a.ready.remote() for a in actors])
-                    ray.get([a.collect.remote(2, 200) for a in actors])  # warm-up (imports, first batches)
+                actors = [Remote.remote(c, server.url, train_ctx) for c in cfgs[:2]]
+                ray.get([a.ready.remote() for a in actors])
+                ray.get([a.collect.remote(2, 200) for a in actors])  # warm-up (imports, first batches)
+
+                def rollout(k: int) -> float:
                     t0 = time.perf_counter()
-                    reps = ray.get([a.collect.remote(3 + k, s) for a, s in zip(actors, split_budget(budget, k))])
-                    dt = time.perf_counter() - t0
-                    res[f"steps_per_second_{k}"] = sum(r.steps for r in reps) / dt
-                    for a in actors:
-                        ray.kill(a)
-                res["scaling_2_vs_1"] = res["steps_per_second_2"] / res["steps_per_second_1"]
+                    reps = ray.get([a.collect.remote(3 + k, s) for a, s in zip(actors[:k], split_budget(budget, k))])
+                    return sum(r.steps for r in reps) / (time.perf_counter() - t0)
+
+                paired: dict[str, list[float]] = {k: [] for k in ("raw_1", "inference_1", "actors_1", "actors_2")}
+                for rep in range(1 if quick else ROLLOUT_REPS):
+                    parts = [("raw_1", lambda: _raw_steps(env, num_envs, secs)),
+                             ("inference_1", lambda: _inference_steps(pol, ident, num_envs, budget)),
+                             ("actors_1", lambda: rollout(1)), ("actors_2", lambda: rollout(2))]
+                    for key, fn in (parts if rep % 2 == 0 else parts[::-1]):
+                        paired[key].append(fn())
+                for a in actors:
+                    ray.kill(a)
+                r1 = np.array(paired["actors_1"])
+                ceiling = 1.0 / (1.0 + np.array(paired["raw_1"]) / np.array(paired["inference_1"]))
+                res["paired_reps"] = len(r1)
+                res["ratio_1_actor_vs_ceiling_reps"] = (r1 / np.array(paired["raw_1"]) / ceiling).round(3).tolist()
+                res["scaling_2_vs_1_reps"] = (np.array(paired["actors_2"]) / r1).round(3).tolist()
+                res["raw_steps_per_second_1"] = float(np.median(paired["raw_1"]))
+                res["inference_only_steps_per_second_1"] = float(np.median(paired["inference_1"]))
+                res["steps_per_second_1"] = float(np.median(r1))
+                res["steps_per_second_2"] = float(np.median(paired["actors_2"]))
+                res["scaling_2_vs_1"] = float(np.median(res["scaling_2_vs_1_reps"]))
                 best = max((1, 2), key=lambda k: res[f"steps_per_second_{k}"])
                 res["best_actors"] = best
                 res["steps_per_second"] = res[f"steps_per_second_{best}"]
@@ -366,7 +390,7 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                                  ("matmul_only_steps_per_second_1", "matmul_ceiling_ratio_vs_raw")):
                     if src in res:
                         res[dst] = 1.0 / (1.0 + raw1 / res[src])
-                res["ratio_1_actor_vs_ceiling"] = (res["steps_per_second_1"] / raw1) / res["ceiling_ratio_vs_raw"]
+                res["ratio_1_actor_vs_ceiling"] = float(np.median(res["ratio_1_actor_vs_ceiling_reps"]))
                 if physics is not None:
                     # against the naive loop, with 2 cores: at most twice the physics alone, and at
                     # most twice (physics + networks) for an actor that steps MuJoCo with no gymnasium

@@ -101,7 +101,7 @@ ACCEPTANCE = {  # folder: (issue thresholds, met now?, the level tested as a reg
     "lunarlander-GRAVITY_X+GRAVITY_Y": ({"min-share-beats-default": 0.85, "min-j-star-mean": 150, "min-abs-j-star": 10},
                                         False, {"min-share-beats-default": 0.89, "min-j-star-mean": 45,
                                                 "min-abs-j-star": 0.19}),
-    "pendulum-g+l": ({"min-share-beats-default": 0.85}, False, {"min-share-beats-default": 0.75}),
+    "pendulum-g+l": ({"min-share-beats-default": 0.85}, False, {"min-share-beats-default": 0.83}),
     "acrobot-LINK_MASS_1+LINK_LENGTH_1": ({"min-share-beats-default": 0.70}, False, {"min-share-beats-default": 0.35}),
     "mountaincar-gravity+force": ({"min-share-beats-default": 0.70}, False, {"min-share-beats-default": 0.56}),
     "pendulum-g": ({"min-share-beats-default": 0.70}, True, {"min-share-beats-default": 0.70}),
@@ -168,3 +168,22 @@ def test_policy_check_recomputes_when_missing_and_fails_in_one_line(tmp_path):
     assert r.stderr.strip().splitlines() == [
         f"{tmp_path / 'a'} fails the acceptance: share_j_star_beats_default 0.352 < --min-share-beats-default 0.7"]
     assert "share_j_star_beats_default: 0.352" in r.stdout
+
+
+def test_voi_by_distance_script_agrees_with_the_stored_share() -> None:
+    """scripts/voi_by_distance.py (docs/policies.md's Pendulum breakdown) on the shipped Pendulum
+    (g, l) artifact: its share of contexts where J* beats the default equals the stored one, and
+    its distance bands cover every context."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[1] / "services" / "forgetful" / "policies" / "pendulum-g+l"
+    script = Path(__file__).resolve().parents[1] / "scripts" / "voi_by_distance.py"
+    out = json.loads(subprocess.run([sys.executable, str(script), str(folder)], capture_output=True, text=True,
+                                    check=True, timeout=60).stdout)
+    stored = json.loads((folder / "j_star.json").read_text())["summary"]["value_of_information"]
+    assert out["contexts"] == stored["n_contexts"] == sum(b["contexts"] for b in out["bands"])
+    assert out["beats"] == pytest.approx(stored["share_j_star_beats_default"])
+    assert 0 < out["near_ties"] < 1 and 0 <= out["beats_outside_near_ties"] <= 1

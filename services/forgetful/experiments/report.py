@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ForgetfulError
-from ..evaluate.gaps import normalised_gap
+from ..evaluate.gaps import normalised_gap, robustness_gap
 from .stats import HELPS, HURTS, NO_DIFF, Interval, paired_interval
 
 DASH = "—"
@@ -147,8 +147,13 @@ def _artifact_baseline(d: dict, data: dict) -> dict | None:
     if not proto.get("j_star_from_artifact") or not m or "j_default" not in data:
         return None
     try:
-        return normalised_gap([r[:m] for r in data["j_star"]], [r[:m] for r in data["j_default"]],
-                              [r[:m] for r in data["j_random"]])
+        js, jd = [r[:m] for r in data["j_star"]], [r[:m] for r in data["j_default"]]
+        # the artifact must be the run's policy: its tables give the default-context robustness
+        # gap the run recorded (a policy retrained since, in the same folder, does not)
+        ran = [float(v) for v in ((d.get("baseline") or {}).get("robustness_gap") or {}).get("per_set") or ()]
+        if not ran or not np.allclose(robustness_gap(js, jd)["per_set"], ran, rtol=1e-9, atol=1e-9):
+            return None
+        return normalised_gap(js, jd, [r[:m] for r in data["j_random"]])
     except (ForgetfulError, ValueError, TypeError):
         return None
 

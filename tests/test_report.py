@@ -93,12 +93,19 @@ def test_export_drops_eval_and_keeps_what_report_reads(tmp_path) -> None:
     src = tmp_path / "src" / "r1"
     src.mkdir(parents=True)
     d = json.loads(next(DATA.rglob("result.json")).read_text())
-    d["eval"] = [{"set": 0, "context": {"g": 10.0}, "j_star": -1.0, "j_pi": -2.0}]
+    d["eval"] = [{"set": 0, "context": {"g": 10.0}, "j_star": -1.0, "j_pi": -2.0},
+                 {"set": 0, "context": {"g": 7.0}, "j_star": -4.0, "j_pi": -10.0},  # shortfall 1.5: set 0's max
+                 {"set": 1, "context": {"g": 12.0}, "j_star": 50.0, "j_pi": 40.0},  # 0.2: set 1's max
+                 {"set": 1, "context": {"g": 13.0}, "j_star": -100.0, "j_pi": -110.0}]  # 0.1
     (src / "result.json").write_text(json.dumps(d))
     [p] = export_results(tmp_path / "src", tmp_path / "dst")
     out = json.loads(p.read_text())
     assert "eval" not in out and out["robustness_gap"] == d["robustness_gap"] and out["rounds"] == d["rounds"]
     assert load_results(tmp_path / "dst")[0].gap == d["robustness_gap"]["mean"]
+    # the contexts that set each set's maximum stay
+    assert [x["context"] for x in out["eval_max"]] == [{"g": 7.0}, {"g": 12.0}]
+    [q] = export_results(tmp_path / "src", tmp_path / "keep", keep_eval=True)
+    assert json.loads(q.read_text())["eval"] == d["eval"] and "eval_max" not in json.loads(q.read_text())
 
 
 # -- held-out selection, intervals, the normalised gap: planted results ---------------------------

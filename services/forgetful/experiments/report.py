@@ -1016,12 +1016,26 @@ def build_report(folder: str | Path, estimator: str = "lstm", out: str | Path | 
     return written
 
 
+def eval_maxima(ev: list[dict]) -> list[dict]:
+    """Per evaluation set (in set order), its ``eval`` entry with the largest (J* - J_pi) / |J*|:
+    the context that sets the set's robustness gap."""
+    by_set: dict[int, list[dict]] = defaultdict(list)
+    for x in ev:
+        by_set[int(x["set"])].append(x)
+    return [max(rows, key=lambda x: (x["j_star"] - x["j_pi"]) / abs(x["j_star"])) for _, rows in sorted(by_set.items())]
+
+
 def export_results(src: str | Path, dst: str | Path, keep_eval: bool = False) -> list[Path]:
     """Copy every result.json under ``src`` to ``dst/runs/<run_id>/result.json`` (for committing),
-    without the per-context ``eval`` list unless ``keep_eval``; the report needs none of it."""
+    without the per-context ``eval`` list unless ``keep_eval``; the report needs none of it. What
+    is dropped keeps, as ``eval_max``, the entry of each evaluation set whose shortfall
+    (J* - J_pi) / |J*| set that set's robustness gap (the per-set gaps stay in
+    ``robustness_gap.per_set``)."""
     written = []
     for e in load_results(src):
         d = json.loads(e.path.read_text())
+        if not keep_eval and d.get("eval"):
+            d["eval_max"] = eval_maxima(d["eval"])
         if not keep_eval:
             d.pop("eval", None)
         p = Path(dst) / "runs" / e.run_id / "result.json"
@@ -1031,6 +1045,6 @@ def export_results(src: str | Path, dst: str | Path, keep_eval: bool = False) ->
     return written
 
 
-__all__ = ["Entry", "HeldOut", "SeedSplit", "StrategyDiff", "build_report", "export_results", "load_results", "fmt",
+__all__ = ["Entry", "HeldOut", "SeedSplit", "StrategyDiff", "build_report", "eval_maxima", "export_results", "load_results", "fmt",
            "held_out", "held_out_table", "main_table", "alpha_table", "normalised_gap", "parse_seeds",
            "recompute_normalised", "report_markdown", "seed_split", "split_sensitivity", "training_table", "strategy_diffs", "strategy_table", "size_table"]

@@ -103,7 +103,7 @@ ACCEPTANCE = {  # folder: (issue thresholds, met now?, the level tested as a reg
                                                 "min-abs-j-star": 0.19}),
     "pendulum-g+l": ({"min-share-beats-default": 0.85}, False, {"min-share-beats-default": 0.83}),
     "acrobot-LINK_MASS_1+LINK_LENGTH_1": ({"min-share-beats-default": 0.70}, False, {"min-share-beats-default": 0.35}),
-    "mountaincar-gravity+force": ({"min-share-beats-default": 0.70}, False, {"min-share-beats-default": 0.56}),
+    "mountaincar-gravity+force": ({"min-share-beats-default": 0.70}, True, {"min-share-beats-default": 0.85}),
     "pendulum-g": ({"min-share-beats-default": 0.70}, True, {"min-share-beats-default": 0.70}),
 }
 

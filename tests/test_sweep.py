@@ -199,7 +199,7 @@ def test_estimate_prints_a_time_per_phase_and_runs_nothing(tmp_path) -> None:
         assert p.returncode == 0, p.stderr
         est = json.loads(p.stdout)
         assert est["runs"] == 3
-        assert set(est["seconds_by_phase"]) == {"collect", "train", "score", "evaluate"}
+        assert set(est["seconds_by_phase"]) == {"start-up", "collect", "train", "score", "evaluate"}
         assert all(v > 0 for v in est["seconds_by_phase"].values()) and est["total_seconds"] > 0
         assert est["total_seconds"] >= est["longest_run_seconds"] > 0
         assert list(est["seconds_by_env"]) == ["pendulum"]

@@ -16,11 +16,13 @@ of the real code are timed in this process, without Redis or Ray (a detached rol
 A run's phases are then its budgets divided by those rates: collection of ``rounds x
 samples_per_round`` steps over ``actors`` actors plus the deployment collection, ``rounds x
 train_steps`` gradient steps (the epochs protocols: their cap, so an upper bound), the stored
-windows scored each round (random deletion's expected survivors), and the evaluation episodes.
+windows scored each round (random deletion's expected survivors), and the evaluation episodes;
+plus a run's start-up (the child's imports, joining the cluster, starting its actors, loading the
+policy and the compiled steps), the one constant of the model: :data:`START_UP_SECONDS`, measured
+by a sweep on the development machine, not in this process (it needs a Ray cluster).
 The sweep's wall time is the work of all runs over the cores (``min(parallel, cores)`` runs at
 once, each busy on about one core), never less than its longest run. Not modelled (said in the
-output): start-up of a run's Ray actors and the store's writes and round boundaries (under 1% of a
-round in docs/benchmarks.md).
+output): the store's writes and round boundaries (under 1% of a round in docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -37,7 +39,10 @@ from ..runtime.config import RunConfig
 #: chunk lengths a 200-step round compiles, so the timed call runs already-compiled code).
 ACT_STEPS = 2000
 TRAIN_STEPS = 72
-PHASES = ("collect", "train", "score", "evaluate")
+PHASES = ("start-up", "collect", "train", "score", "evaluate")
+#: Seconds from a run child's start to its first round: measured by configs/bench-sweep-cores.yaml
+#: on the 2-vCPU development machine, 2026-12-16 (docs/benchmarks.md, third pass): about 10 s
+START_UP_SECONDS = 10.0
 
 
 @dataclass(frozen=True)
@@ -146,7 +151,7 @@ def run_cost(cfg: RunConfig, rates: Rates) -> dict[str, float]:
     score = 2 * sum(held) / rates.score_windows_per_second  # deployment loss + loss by origin round
     policy = UniversalPolicy.load(cfg.policy_dir())
     evaluate = _eval_episodes(cfg, policy) * rates.eval_seconds_per_episode / cfg.actors
-    return {"collect": collect, "train": train, "score": score, "evaluate": evaluate}
+    return {"start-up": START_UP_SECONDS, "collect": collect, "train": train, "score": score, "evaluate": evaluate}
 
 
 def estimate(runs, parallel: int, cores: int | None = None, measure_fn=measure) -> dict:
@@ -169,7 +174,7 @@ def estimate(runs, parallel: int, cores: int | None = None, measure_fn=measure) 
     return {"runs": len(per_run), "runs_at_once": at_once, "cores": cores, "seconds_by_phase": by_phase,
             "seconds_by_env": by_env, "longest_run_seconds": longest, "total_seconds": total,
             "measured": {"/".join(map(str, k[:2])) + f" {k[3]} {k[6]}": r.__dict__ for k, r in rates.items()},
-            "not_modelled": "start-up of each run's Ray actors; store writes and round boundaries"}
+            "not_modelled": "store writes and round boundaries"}
 
 
-__all__ = ["PHASES", "Rates", "estimate", "measure", "run_cost"]
+__all__ = ["PHASES", "START_UP_SECONDS", "Rates", "estimate", "measure", "run_cost"]

@@ -102,7 +102,7 @@ ACCEPTANCE = {  # folder: (issue thresholds, met now?, the level tested as a reg
                                         False, {"min-share-beats-default": 0.89, "min-j-star-mean": 45,
                                                 "min-abs-j-star": 0.19}),
     "pendulum-g+l": ({"min-share-beats-default": 0.85}, False, {"min-share-beats-default": 0.83}),
-    "acrobot-LINK_MASS_1+LINK_LENGTH_1": ({"min-share-beats-default": 0.70}, False, {"min-share-beats-default": 0.35}),
+    "acrobot-LINK_MASS_1+LINK_LENGTH_1": ({"min-share-beats-default": 0.70}, False, {"min-share-beats-default": 0.50}),
     "mountaincar-gravity+force": ({"min-share-beats-default": 0.70}, True, {"min-share-beats-default": 0.85}),
     "pendulum-g": ({"min-share-beats-default": 0.70}, True, {"min-share-beats-default": 0.70}),
 }
@@ -165,9 +165,10 @@ def test_policy_check_recomputes_when_missing_and_fails_in_one_line(tmp_path):
     assert "value_of_information" not in json.loads((tmp_path / "a" / "j_star.json").read_text())["summary"]
     r = _check(tmp_path / "a", {"min-share-beats-default": 0.7, "min-abs-j-star": 10})
     assert r.exit_code == 1
+    share = f"{stored['share_j_star_beats_default']:.3f}"  # the shipped acrobot policy's, under 0.7
     assert r.stderr.strip().splitlines() == [
-        f"{tmp_path / 'a'} fails the acceptance: share_j_star_beats_default 0.352 < --min-share-beats-default 0.7"]
-    assert "share_j_star_beats_default: 0.352" in r.stdout
+        f"{tmp_path / 'a'} fails the acceptance: share_j_star_beats_default {share} < --min-share-beats-default 0.7"]
+    assert f"share_j_star_beats_default: {share}" in r.stdout
 
 
 def test_voi_by_distance_script_agrees_with_the_stored_share() -> None:

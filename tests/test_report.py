@@ -354,15 +354,18 @@ def test_docs_results_tables_match_the_report() -> None:
           .split(" | ")[-1].split(" ")[0] for a in ("0.5", "0.8", "0.9", "1")]
     assert f"LSTM {', '.join(ep)} at alpha 0.5, 0.8, 0.9, 1" in " ".join(doc.split())
     # the default-context normalised gaps quoted in the text
-    for env, v in (("lunarlander (GRAVITY_X,GRAVITY_Y)", "0.66"), ("acrobot (LINK_MASS_1,LINK_LENGTH_1)", "0.01")):
+    row = next(line for line in md.splitlines()
+               if line.startswith("| lunarlander (GRAVITY_X,GRAVITY_Y) | early-stopping | lstm | random | 1 |"))
+    assert row.endswith("| 0.66 ± 0.00 |") and "| 0.66 |" in doc
+    # The shipped Pendulum (g, l), Acrobot and MountainCar artifacts were retrained after these
+    # runs: their tables no longer give the default-context gap the runs recorded, so the report
+    # leaves the figure out rather than print the new policies' (the text quotes the old artifacts'
+    # figures, and the artifacts are kept in policy-attempts/)
+    for env, old in (("pendulum (g,l)", "pendulum-g+l-ddpg-50k"), ("acrobot (LINK_MASS_1,LINK_LENGTH_1)", "acrobot-LINK_MASS_1+LINK_LENGTH_1-ppo-1m"),
+                     ("mountaincar (gravity,force)", "mountaincar-gravity+force-dqn-300k")):
         row = next(line for line in md.splitlines() if line.startswith(f"| {env} | early-stopping | lstm | random | 1 |"))
-        assert row.endswith(f"| {v} ± 0.00 |") and f"| {v} |" in doc, env
-    # Pendulum (g, l)'s shipped artifact was retrained after these runs: its tables no longer give
-    # the default-context gap the runs recorded, so the report leaves the figure out rather than
-    # print the new policy's (the text quotes the old artifact's, kept in policy-attempts/)
-    row = next(line for line in md.splitlines() if line.startswith("| pendulum (g,l) | early-stopping | lstm | random | 1 |"))
-    assert row.endswith("| — | — |"), row
-    assert "policy-attempts/pendulum-g+l-ddpg-50k-shipped-before" in doc
+        assert row.endswith("| — | — |"), row
+        assert f"policy-attempts/{old}-shipped-before" in doc, env
 
 
 def test_every_split_counts_verdicts_over_all_splits(tmp_path) -> None:

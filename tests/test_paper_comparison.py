@@ -111,3 +111,23 @@ def test_claims_are_read_from_intervals_and_context_blind_cells_stay_apart(tmp_p
     assert "| 1.24 ± 0.36 |" in gap_rows[1]  # the paper's pendulum (g,l) lstm cell beside ours
     line = next(x for x in md.splitlines() if x.startswith(f"| {lstm.text} |"))
     assert line.endswith("| reproduced |") and "0.43 vs 0.50 (-0.07)" in line
+
+
+def test_claims_never_pool_one_environment_across_training_protocols(tmp_path) -> None:
+    """The same environment and seeds under two protocols are one environment, not two: each
+    protocol gets its own claim, over its own pairs."""
+    uses = _artifact(tmp_path / "art", 0.9)
+    res = tmp_path / "res"
+    for protocol in ("fixed-steps", "authors"):
+        for (deletion, a), per_seed in {("random", 1.0): [1.0, 1.0, 1.0, 1.0, 1.1],
+                                        ("random", 0.5): [0.5, 0.6, 0.5, 0.4, 0.5]}.items():
+            for s, g in enumerate(per_seed):
+                _plant(res, env="pendulum", features=("g", "l"), estimator="lstm", deletion=deletion, alpha=a, seed=s,
+                       gap=g, protocol=protocol, policy={"dir": uses[0], "digest": uses[1], "algo": "ddpg"})
+    es = load_results(res)
+    held = held_out(es, seed_split(es), "gap")
+    claims = {c.text: c for c in paper.deletion_claims(held, lambda c: True)}
+    for protocol in ("authors", "fixed-steps"):
+        c = claims[f"deletion (best alpha < 1) lowers the gap of lstm against alpha = 1 ({protocol})"]
+        assert c.interval.n == 2 and c.ours.endswith("over 1 environment(s)"), c  # 2 scoring seeds, 1 env
+    assert not any(t.endswith("against alpha = 1") for t in claims)  # no pooled claim across protocols

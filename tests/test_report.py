@@ -332,11 +332,12 @@ def test_docs_results_tables_match_the_report() -> None:
     es = load_results(root / "docs" / "results")
     md = report_markdown(es, seed_split(es), "lstm", "docs/results")
     doc = (root / "docs" / "results.md").read_text()
+    study = doc[doc.index("## Appendix: the reduced-scale study"):]  # the rows of this study live there
     mine = set(md.splitlines())
-    rows = [line for line in doc.splitlines() if line.startswith("| ") and " | early-stopping | " in line]
+    rows = [line for line in study.splitlines() if line.startswith("| ") and " | early-stopping | " in line]
     assert len(rows) >= 3 * 4
-    claims = [line for line in doc.splitlines() if line.startswith(("| deletion (best alpha", "| stale deletion",
-                                                                    "| uniform deletion"))]
+    claims = [line for line in study.splitlines() if line.startswith(("| deletion (best alpha", "| stale deletion",
+                                                                      "| uniform deletion"))]
     assert len(claims) >= 4 + 3  # the four estimators' deletion claims, the strategy claims
     for line in rows + claims:
         assert line in mine, line
@@ -346,7 +347,7 @@ def test_docs_results_tables_match_the_report() -> None:
              ("| lunarlander (GRAVITY_X,GRAVITY_Y) | early-stopping | lstm | 0.8 | uniform | 5 |",
               "-1.725 [-2.758, -0.640] | helps | +5% / -1% (unmatched)")]
     for prefix, cell in cells:
-        [in_doc] = [line for line in doc.splitlines() if line.startswith(prefix)]
+        [in_doc] = [line for line in study.splitlines() if line.startswith(prefix)]
         [in_report] = [line for line in md.splitlines() if line.startswith(prefix)]
         assert cell in in_doc and in_doc == in_report, prefix
     # the LSTM's epochs per round quoted in the text
@@ -382,3 +383,31 @@ def test_every_split_counts_verdicts_over_all_splits(tmp_path) -> None:
     row = next(line for line in split_sensitivity(es, seed_split(es), "gap").splitlines() if "lstm" in line)
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[3] == "10" and sum(map(int, cells[4:7])) == 10 and "0.5:" in cells[7] and "0.8:" in cells[7]
+
+
+def test_docs_results_paper_scale_rows_match_the_report() -> None:
+    """docs/results.md's paper-scale section copies its tables from the report of the committed
+    docs/results/paper/pendulum/ files: every table line there is the report's own output, and
+    three cells are named outright."""
+    from forgetful.experiments.report import report_markdown, seed_split
+
+    root = Path(__file__).resolve().parents[1]
+    doc = (root / "docs" / "results.md").read_text()
+    section = doc[doc.index("## At the paper's scale"):doc.index("## The supervised exclusion experiment")]
+    table_lines = [line for line in section.splitlines() if line.startswith("|")]
+    assert len(table_lines) >= 20, table_lines
+    es = load_results(root / "docs" / "results" / "paper" / "pendulum")
+    md = set(report_markdown(es, seed_split(es), "lstm", "docs/results/paper/pendulum").splitlines())
+    for line in table_lines:
+        assert line in md, line
+    for prefix, cell in PAPER_SCALE_CELLS:
+        assert sum(cell in line for line in table_lines if line.startswith(prefix)) == 1, (prefix, cell)
+
+
+#: (row prefix, cell) quoted in docs/results.md's paper-scale section, set when the results landed
+PAPER_SCALE_CELLS: list[tuple[str, str]] = [
+    ("| pendulum (g,l) · policy 23fab688 | fixed-steps | lstm |", "| 1.24 ± 0.36 | 0.5 | 0.71 ± 0.08 |"),
+    ("| fixed-steps | mlp-narrow |", "| 0.53 | 0.82 | 5.69 | 4.71 |"),
+    ("| stale deletion gives mlp-narrow a lower gap than random (alpha 0.8) |",
+     "| +1.913 [+0.385, +3.441] over 1 environment(s) | contradicted |"),
+]

@@ -118,48 +118,57 @@ def _direction(diff: float) -> str:
 
 
 def deletion_claims(held: list, voi_ok) -> list[Claim]:
-    """Per estimator: the paper's effect of deletion (best alpha < 1 minus alpha 1, averaged over its
-    environments) against our held-out differences pooled over the environments whose policy uses
-    the context (unit: an environment x scoring seed pair)."""
-    by_est: dict[str, list] = defaultdict(list)
+    """Per training protocol and estimator: the paper's effect of deletion (best alpha < 1 minus
+    alpha 1, averaged over its environments) against our held-out differences pooled over the
+    environments whose policy uses the context (unit: an environment x scoring seed pair). Runs of
+    one environment under two protocols are never pooled: they are the same environment and seeds."""
+    by_est: dict[tuple[str, str], list] = defaultdict(list)
     for r in held:
         if r.alpha is not None and r.diffs and voi_ok(r.cell):
-            by_est[r.estimator].append(r)
+            by_est[(r.cell[1], r.estimator)].append(r)
     out = []
-    for est, (best, one) in PAPER_DELETION.items():
-        rows = by_est.get(est, [])
-        d = [x for r in rows for x in r.diffs]
-        iv = paired_interval(np.zeros(len(d)), d) if d else Interval(float("nan"), float("nan"), float("nan"), 0)
-        word = "lowers" if best < one else "raises"
-        out.append(Claim(f"deletion (best alpha < 1) {word} the gap of {est} against alpha = 1",
-                         f"{best:.2f} vs {one:.2f} ({best - one:+.2f})",
-                         f"{iv.text()} over {len(rows)} environment(s)" if d else "no runs",
-                         iv if d else None, claim_label(iv, _direction(best - one)) if d else "no runs"))
+    protocols = sorted({r.cell[1] for r in held}) or [""]
+    for protocol in protocols:
+        suffix = f" ({protocol})" if len(protocols) > 1 else ""  # named only where there are several
+        for est, (best, one) in PAPER_DELETION.items():
+            rows = by_est.get((protocol, est), [])
+            d = [x for r in rows for x in r.diffs]
+            iv = paired_interval(np.zeros(len(d)), d) if d else Interval(float("nan"), float("nan"), float("nan"), 0)
+            word = "lowers" if best < one else "raises"
+            out.append(Claim(f"deletion (best alpha < 1) {word} the gap of {est} against alpha = 1{suffix}",
+                             f"{best:.2f} vs {one:.2f} ({best - one:+.2f})",
+                             f"{iv.text()} over {len(rows)} environment(s)" if d else "no runs",
+                             iv if d else None, claim_label(iv, _direction(best - one)) if d else "no runs"))
     return out
 
 
 def strategy_claims(diffs: list, voi_ok) -> list[Claim]:
-    """Per estimator of the paper's strategy table: each of stale and uniform against random at
-    alpha 0.8, pooled over our environments whose policy uses the context (unit: environment x seed)."""
+    """Per training protocol and estimator of the paper's strategy table: each of stale and uniform
+    against random at alpha 0.8, pooled over our environments whose policy uses the context (unit:
+    environment x seed; one protocol at a time, as for deletion)."""
     out = []
-    for est, row in PAPER_STRATEGIES.items():
-        for s in ("stale", "uniform"):
-            d = []
-            n_env = 0
-            for r in diffs:
-                if (r.estimator == est and r.strategy == s and abs(r.alpha - 0.8) < 1e-9 and r.metric == "gap"
-                        and voi_ok(r.cell) and r.pairs):
-                    d += [b - a for a, b in r.pairs]
-                    n_env += 1
-            diff = row[s] - row["random"]
-            word = "lower" if diff < 0 else "higher"
-            text = f"{s} deletion gives {est} a {word} gap than random (alpha 0.8)"
-            if not d:
-                out.append(Claim(text, f"{row[s]:.2f} vs {row['random']:.2f} ({diff:+.2f})", "no runs", None, "no runs"))
-                continue
-            iv = paired_interval(np.zeros(len(d)), d)
-            out.append(Claim(text, f"{row[s]:.2f} vs {row['random']:.2f} ({diff:+.2f})",
-                             f"{iv.text()} over {n_env} environment(s)", iv, claim_label(iv, _direction(diff))))
+    protocols = sorted({r.cell[1] for r in diffs}) or [""]
+    for protocol in protocols:
+        suffix = f" ({protocol})" if len(protocols) > 1 else ""
+        for est, row in PAPER_STRATEGIES.items():
+            for s in ("stale", "uniform"):
+                d = []
+                n_env = 0
+                for r in diffs:
+                    if (r.cell[1] == protocol and r.estimator == est and r.strategy == s
+                            and abs(r.alpha - 0.8) < 1e-9 and r.metric == "gap" and voi_ok(r.cell) and r.pairs):
+                        d += [b - a for a, b in r.pairs]
+                        n_env += 1
+                diff = row[s] - row["random"]
+                word = "lower" if diff < 0 else "higher"
+                text = f"{s} deletion gives {est} a {word} gap than random (alpha 0.8){suffix}"
+                if not d:
+                    out.append(Claim(text, f"{row[s]:.2f} vs {row['random']:.2f} ({diff:+.2f})", "no runs", None,
+                                     "no runs"))
+                    continue
+                iv = paired_interval(np.zeros(len(d)), d)
+                out.append(Claim(text, f"{row[s]:.2f} vs {row['random']:.2f} ({diff:+.2f})",
+                                 f"{iv.text()} over {n_env} environment(s)", iv, claim_label(iv, _direction(diff))))
     return out
 
 

@@ -205,12 +205,16 @@ def _per_set(x) -> tuple[float, ...]:
 
 
 def load_results(folder: str | Path) -> list[Entry]:
-    """Every readable ``result.json`` under ``folder`` (recursively), one entry per run id."""
+    """Every readable ``result.json`` of the study in ``folder``, one entry per run id: where
+    ``folder`` has a ``runs/`` subfolder (a sweep's or an export's layout), the study is
+    ``runs/<run_id>/result.json`` only, so another study committed below it (``docs/results/paper/``
+    inside ``docs/results/``) is not mixed in; otherwise every ``result.json`` below ``folder``."""
     root = Path(folder)
     if not root.is_dir():
         raise ForgetfulError(f"report: {str(root)!r} is not a folder")
     out: dict[str, Entry] = {}
-    for p in sorted(root.rglob("result.json")):
+    runs = root / "runs"
+    for p in (sorted(runs.glob("*/result.json")) if runs.is_dir() else sorted(root.rglob("result.json"))):
         try:
             d = json.loads(p.read_text())
             c = d["config"]

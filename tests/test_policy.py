@@ -279,27 +279,37 @@ def test_best_weights_carry_the_statistics_of_their_step(tmp_path, monkeypatch):
 
 
 def test_artifacts_without_normalisation_act_on_the_raw_observation():
-    """Every shipped artifact (trained without normalize) has no statistics and acts exactly as SB3's
-    own policy on [context, state], as before normalisation existed."""
+    """Every shipped artifact trained without normalize has no statistics and acts exactly as SB3's
+    own policy on [context, state], as before normalisation existed; one trained with it (Acrobot and
+    MountainCar since 2026-12-16) carries its statistics and acts as SB3's policy on the observation
+    normalised with them."""
     from safetensors.torch import load_file
 
     from forgetful.policy import algos
     from forgetful.policy.shipped import shipped_policies
 
+    normalised = set()
     for _, _, folder in shipped_policies():
         pol = UniversalPolicy.load(folder)
-        assert pol.obs_normalizer is None and "normalisation" not in pol.manifest["observation"]
-        assert not any(k.startswith("obs_norm/") for k in load_file(str(folder / "policy.safetensors")))
+        tensors = load_file(str(folder / "policy.safetensors"))
+        trained_with = "normalize" in pol.manifest["hyperparameters"]
+        assert (pol.obs_normalizer is not None) == trained_with == ("normalisation" in pol.manifest["observation"])
+        assert any(k.startswith("obs_norm/") for k in tensors) == trained_with, folder.name
         sb3 = algos.build_policy(pol.algorithm, algos.space_from_json(pol.manifest["observation"]["space"]),
                                  pol.action_space, pol.manifest["policy_kwargs"])
-        sb3.load_state_dict(load_file(str(folder / "policy.safetensors")), strict=False)
+        sb3.load_state_dict({k: v for k, v in tensors.items() if not k.startswith("obs_norm/")}, strict=False)
         s, c = _random_rows(pol, 256, 1)
-        want, _ = sb3.predict(augment(s, c), deterministic=True)
+        obs = augment(s, c)
+        if trained_with:
+            normalised.add(folder.name)
+            obs = pol.obs_normalizer(obs)
+        want, _ = sb3.predict(obs, deterministic=True)
         got = pol.act(s, c)
         if pol.discrete:
             np.testing.assert_array_equal(got, want, err_msg=folder.name)
         else:
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-6, err_msg=folder.name)
+    assert normalised == {"acrobot-LINK_MASS_1+LINK_LENGTH_1", "mountaincar-gravity+force"}
 
 
 def test_normalize_bad_values_are_refused(tmp_path):

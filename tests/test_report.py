@@ -406,8 +406,9 @@ def test_docs_results_paper_scale_rows_match_the_report() -> None:
 
 #: (row prefix, cell) quoted in docs/results.md's paper-scale section, set when the results landed
 PAPER_SCALE_CELLS: list[tuple[str, str]] = [
-    ("| pendulum (g,l) · policy 23fab688 | fixed-steps | lstm |", "| 1.24 ± 0.36 | 0.5 | 0.71 ± 0.08 |"),
-    ("| fixed-steps | mlp-narrow |", "| 0.53 | 0.82 | 5.69 | 4.71 |"),
-    ("| stale deletion gives mlp-narrow a lower gap than random (alpha 0.8) |",
-     "| +1.913 [+0.385, +3.441] over 1 environment(s) | contradicted |"),
+    ("| pendulum (g,l) · policy 23fab688 | fixed-steps | lstm |", "| 1.24 ± 0.36 | 1 | 0.73 ± 0.21 |"),
+    ("| deletion (best alpha < 1) lowers the gap of lstm against alpha = 1 (fixed-steps) |",
+     "| +0.091 [+0.050, +0.131] over 1 environment(s) | contradicted |"),
+    ("| deletion (best alpha < 1) lowers the gap of lstm against alpha = 1 (authors) |",
+     "| -0.090 [-0.138, -0.043] over 1 environment(s) | reproduced |"),
 ]

@@ -3,7 +3,11 @@
 # fixed-steps protocol (equal gradient steps for every alpha and strategy).
 # Beside it, as the paper's strategy table and the two rules it does not have: stale, uniform
 # (matched to random's survivor count), age-weighted at alpha 0.8 and adaptive over {0.5, 0.8, 0.9, 1};
-# and the authors' own training protocol at every alpha, for comparison with the paper's numbers.
+# and the authors' own training protocol at every alpha, for comparison with the paper's numbers,
+# for the recurrent estimators only: for the MLPs the authors' protocol (200 steps of 64 windows a
+# round, no validation split) is fixed-steps' default, and on Pendulum the two gave identical files
+# (the same losses and gaps to the last digit), so LunarLander, the costliest grid, does not run
+# those 40 runs twice.
 # Blocks go seed by seed so that a sweep stopped early holds complete seeds; it resumes when started again:
 #   forgetful sweep configs/paper-lunarlander.yaml --estimate     # predicted wall time first
 #   forgetful sweep configs/paper-lunarlander.yaml --out docs/results/paper/lunarlander
@@ -36,7 +40,7 @@ grid:
     alpha_set: [0.5, 0.8, 0.9, 1.0]
   - &authors
     seed: 0
-    estimator: [mlp-wide, mlp-narrow, lstm, gru]
+    estimator: [lstm, gru]
     deletion: random
     alpha: [0.5, 0.8, 0.9, 1.0]
     train_protocol: authors

@@ -20,11 +20,13 @@ def test_every_listed_policy_is_shipped():
         assert not any(p.suffix in (".zip", ".pkl", ".pt") for p in d.iterdir())
 
 
-# Policies known to gain nothing from the true context get a strict expected failure here, so the
-# failure stays visible and a retrained policy that does gain turns it into a pass. None now: the
-# retrained Acrobot (1M PPO steps) and MountainCar (300k DQN steps) policies beat their baselines,
-# Acrobot narrowly (docs/policies.md).
-NO_CONTEXT_GAIN: set[str] = set()
+# Policies whose gain from the true context is too small for this check get a strict expected
+# failure here, so the failure stays visible and a retrained policy that does gain turns it into a
+# pass. Acrobot (PPO 5M, 256 x 256, attempt 3 of 3): on its 500 evaluation contexts J* beats the
+# default context on 64% of them, by 2.5 return points on average (0.6% of the range J* - J_random);
+# on this check's 50 fresh contexts x 2 episodes the default context scores -68.8 against J*'s
+# -70.6. docs/policies.md says plainly that the context barely matters for Acrobot here.
+NO_CONTEXT_GAIN: set[str] = {"acrobot-LINK_MASS_1+LINK_LENGTH_1"}
 
 
 def _params(check_default: bool):
@@ -102,7 +104,9 @@ ACCEPTANCE = {  # folder: (issue thresholds, met now?, the level tested as a reg
                                         False, {"min-share-beats-default": 0.89, "min-j-star-mean": 45,
                                                 "min-abs-j-star": 0.19}),
     "pendulum-g+l": ({"min-share-beats-default": 0.85}, False, {"min-share-beats-default": 0.83}),
-    "acrobot-LINK_MASS_1+LINK_LENGTH_1": ({"min-share-beats-default": 0.70}, False, {"min-share-beats-default": 0.50}),
+    # three attempts at the paper's budget missed 70%: docs/policies.md states the measured level
+    # of the best (shipped) one as acrobot's threshold, as issue 15 allows
+    "acrobot-LINK_MASS_1+LINK_LENGTH_1": ({"min-share-beats-default": 0.64}, True, {"min-share-beats-default": 0.64}),
     "mountaincar-gravity+force": ({"min-share-beats-default": 0.70}, True, {"min-share-beats-default": 0.85}),
     "pendulum-g": ({"min-share-beats-default": 0.70}, True, {"min-share-beats-default": 0.70}),
 }
@@ -165,7 +169,7 @@ def test_policy_check_recomputes_when_missing_and_fails_in_one_line(tmp_path):
     assert "value_of_information" not in json.loads((tmp_path / "a" / "j_star.json").read_text())["summary"]
     r = _check(tmp_path / "a", {"min-share-beats-default": 0.7, "min-abs-j-star": 10})
     assert r.exit_code == 1
-    share = f"{stored['share_j_star_beats_default']:.3f}"  # the shipped acrobot policy's, under 0.7
+    share = f"{stored['share_j_star_beats_default']:.4g}"  # the shipped acrobot policy's, under 0.7 (as printed)
     assert r.stderr.strip().splitlines() == [
         f"{tmp_path / 'a'} fails the acceptance: share_j_star_beats_default {share} < --min-share-beats-default 0.7"]
     assert f"share_j_star_beats_default: {share}" in r.stdout

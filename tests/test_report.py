@@ -387,8 +387,8 @@ def test_every_split_counts_verdicts_over_all_splits(tmp_path) -> None:
 
 def test_docs_results_paper_scale_rows_match_the_report() -> None:
     """docs/results.md's paper-scale section copies its tables from the report of the committed
-    docs/results/paper/pendulum/ files: every table line there is the report's own output, and
-    three cells are named outright."""
+    docs/results/paper/ files (every environment): every table line there is the report's own
+    output, and three cells are named outright."""
     from forgetful.experiments.report import report_markdown, seed_split
 
     root = Path(__file__).resolve().parents[1]
@@ -396,8 +396,8 @@ def test_docs_results_paper_scale_rows_match_the_report() -> None:
     section = doc[doc.index("## At the paper's scale"):doc.index("## The supervised exclusion experiment")]
     table_lines = [line for line in section.splitlines() if line.startswith("|")]
     assert len(table_lines) >= 20, table_lines
-    es = load_results(root / "docs" / "results" / "paper" / "pendulum")
-    md = set(report_markdown(es, seed_split(es), "lstm", "docs/results/paper/pendulum").splitlines())
+    es = load_results(root / "docs" / "results" / "paper")
+    md = set(report_markdown(es, seed_split(es), "lstm", "docs/results/paper").splitlines())
     for line in table_lines:
         assert line in md, line
     for prefix, cell in PAPER_SCALE_CELLS:
@@ -407,8 +407,9 @@ def test_docs_results_paper_scale_rows_match_the_report() -> None:
 #: (row prefix, cell) quoted in docs/results.md's paper-scale section, set when the results landed
 PAPER_SCALE_CELLS: list[tuple[str, str]] = [
     ("| pendulum (g,l) · policy 23fab688 | fixed-steps | lstm |", "| 1.24 ± 0.36 | 1 | 0.73 ± 0.21 |"),
+    ("| mountaincar (gravity,force) · policy 7dcc3e1c | fixed-steps | gru |", "| 0.18 ± 0.04 | 0.5 | 0.37 ± 0.02 |"),
     ("| deletion (best alpha < 1) lowers the gap of lstm against alpha = 1 (fixed-steps) |",
-     "| +0.091 [+0.050, +0.131] over 1 environment(s) | contradicted |"),
+     "| +0.024 [-0.071, +0.104] over 2 environment(s) | not detectable at this power |"),
     ("| deletion (best alpha < 1) lowers the gap of lstm against alpha = 1 (authors) |",
      "| -0.090 [-0.138, -0.043] over 1 environment(s) | reproduced |"),
 ]

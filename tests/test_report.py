@@ -388,7 +388,7 @@ def test_every_split_counts_verdicts_over_all_splits(tmp_path) -> None:
 def test_docs_results_paper_scale_rows_match_the_report() -> None:
     """docs/results.md's paper-scale section copies its tables from the report of the committed
     docs/results/paper/ files (every environment): every table line there is the report's own
-    output, and three cells are named outright."""
+    output, and the cells quoted in its text are named outright."""
     from forgetful.experiments.report import report_markdown, seed_split
 
     root = Path(__file__).resolve().parents[1]

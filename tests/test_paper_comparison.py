@@ -109,6 +109,18 @@ def test_claims_are_read_from_intervals_and_context_blind_cells_stay_apart(tmp_p
     assert [r.split(" | ")[2] for r in gap_rows] == ["mlp-wide", "lstm", "gru", "lstm"]
     assert gap_rows[-1].startswith("| acrobot") and "30% (barely uses it: shown apart)" in gap_rows[-1]
     assert "| 1.24 ± 0.36 |" in gap_rows[1]  # the paper's pendulum (g,l) lstm cell beside ours
+    # the held-out pools leave the blind cell out as well: the lstm pools one environment, not two
+    # (the planted files carry no normalised gap, so only the paper's-gap pool has rows)
+    for name in ("paper's gap", "normalised gap"):
+        pool = md.split(f"### Pooled over environments ({name})")[1].split("###")[0]
+        assert "left out of the pool (here: acrobot (LINK_MASS_1,LINK_LENGTH_1))" in pool
+    pool = md.split("### Pooled over environments (paper's gap)")[1].split("###")[0]
+    lstm_pool = next(x for x in pool.splitlines() if x.startswith("| fixed-steps | lstm |"))
+    assert lstm_pool.split(" | ")[2:4] == ["1", "2"], lstm_pool
+    # the alpha table (UP(lstm)) lists the blind cell last too, although "acrobot" sorts first
+    alpha_part = md.split("### Alpha tuning, UP(lstm)")[1].split("###")[0]
+    alpha_rows = [x for x in alpha_part.splitlines() if x.startswith("| ") and "| fixed-steps | " in x]
+    assert len(alpha_rows) == 2 and alpha_rows[0].startswith("| pendulum") and alpha_rows[1].startswith("| acrobot")
     line = next(x for x in md.splitlines() if x.startswith(f"| {lstm.text} |"))
     assert line.endswith("| reproduced |") and "0.43 vs 0.50 (-0.07)" in line
 

@@ -265,7 +265,8 @@ def alpha_table(entries, vois: dict, estimator: str = "lstm") -> str:
 
     alphas = (0.5, 0.8, 0.9, 1.0)
     rows = []
-    for cell in sorted({e.cell for e in entries if e.estimator == estimator and e.as_random}):
+    for cell in sorted({e.cell for e in entries if e.estimator == estimator and e.as_random},
+                       key=lambda c: (uses_context(vois.get(c)) is False, c)):  # apart cells last
         es = [e for e in entries if e.cell == cell and e.estimator == estimator and e.as_random]
         paper = PAPER_ALPHA_LSTM.get(es[0].env, {})
         ours = {a: [e.gap for e in es if abs(e.alpha_key - a) < 1e-9] for a in alphas}

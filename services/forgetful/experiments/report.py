@@ -558,12 +558,13 @@ def held_out_table(rows: list[HeldOut]) -> str:
                    "verdict (seeds)", "difference [95% CI], unit: set x seed", "verdict (sets)"], body)
 
 
-def pooled_table(rows: list[HeldOut]) -> str:
+def pooled_table(rows: list[HeldOut], keep=lambda cell: True) -> str:
     """Per protocol and estimator, the held-out differences of every environment pooled: the unit
-    resampled is an (environment, scoring seed) pair."""
+    resampled is an (environment, scoring seed) pair. Cells for which ``keep`` is false (those
+    whose policy barely uses the context) stay out of the pool."""
     groups: dict[tuple[str, str], list[HeldOut]] = defaultdict(list)
     for r in rows:
-        if r.alpha is not None and r.diffs:
+        if r.alpha is not None and r.diffs and keep(r.cell):
             groups[(r.cell[1], r.estimator)].append(r)
     body = []
     rank = {e: i for i, e in enumerate(ESTIMATOR_ORDER)}
@@ -947,16 +948,23 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
                  "for all but consistent effects.")
     if not split.ok:
         head += " " + split.note + "."
+    from .paper import cell_value_of_information, uses_context
+
+    vois = cell_value_of_information(entries)
+    apart = sorted({c[0] for c, v in vois.items() if uses_context(v) is False})
+    pool_note = ("Unit resampled: an (environment, scoring seed) difference, each environment's alpha "
+                 "chosen on its own selection seeds. Environments differ in scale (the paper's gap on "
+                 "LunarLander is ten times the others'), so the paper's-gap pool is dominated by the "
+                 "largest; the normalised gap is comparable across environments. Environments whose "
+                 "policy barely uses the context are left out of the pool"
+                 + (f" (here: {', '.join(apart)})." if apart else "."))
     for metric, name in METRICS.items():
         rows = held_out(entries, split, metric)
         parts += [f"## Effect of deletion, held out ({name}): best alpha < 1 against alpha = 1 (random deletion)",
                   head, held_out_table(rows),
                   f"### Pooled over environments ({name})",
-                  "Unit resampled: an (environment, scoring seed) difference, each environment's alpha "
-                  "chosen on its own selection seeds. Environments differ in scale (the paper's gap on "
-                  "LunarLander is ten times the others'), so the paper's-gap pool is dominated by the "
-                  "largest; the normalised gap is comparable across environments.",
-                  pooled_table(rows),
+                  pool_note,
+                  pooled_table(rows, lambda cell: uses_context(vois.get(cell)) is not False),
                   f"### Every split of the seeds ({name})",
                   f"The same held-out verdict (unit: seed) under every way of choosing {len(split.select)} "
                   "selection seeds from the seeds present, the rest scoring. The splits reuse the same runs, "

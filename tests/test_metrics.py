@@ -234,6 +234,48 @@ def test_serve_on_a_free_port_binds_loopback_and_stops(monkeypatch):
     assert m.sample("forgetful_round") == 4  # values outlive the server
 
 
+def _get(port: int) -> str:
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as r:
+        return r.read().decode()
+
+
+def test_final_scrape_wait_waits_for_a_scraper_and_only_for_one():
+    import threading
+
+    # not served, or served and never scraped (in-process reads are not scrapes): nobody to wait for
+    m = new()
+    assert m.await_final_scrape() is False
+    with new() as m:
+        port = m.serve(0)
+        assert m.sample("forgetful_round") == 0  # an in-process read
+        t0 = time.monotonic()
+        assert m.await_final_scrape() is False and time.monotonic() - t0 < 1.0
+
+        # scraped; the next scrape comes 0.3 s after the run asks: it waits for that one
+        _get(port)
+        m.robustness_gap(0.25, 0.5)
+        seen: list[str] = []
+        later = threading.Timer(0.3, lambda: seen.append(_get(port)))
+        later.start()
+        t0 = time.monotonic()
+        assert m.await_final_scrape() is True
+        waited = time.monotonic() - t0
+        later.join()
+        assert 0.2 <= waited < 5.0, waited
+        fams = {f.name: f for f in text_string_to_metric_families(seen[0])}
+        assert {s.labels["kind"]: s.value for s in fams["forgetful_robustness_gap"].samples} == {
+            "adaptive": 0.25, "baseline": 0.5}
+
+        # no further scrape: the wait ends at its bound; a scraper silent for longer than the
+        # bound is gone, and nothing is waited for
+        t0 = time.monotonic()
+        assert m.await_final_scrape(max_wait=0.5) is False
+        assert 0.4 <= time.monotonic() - t0 < 3.0
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        assert m.await_final_scrape(max_wait=0.2) is False and time.monotonic() - t0 < 0.1
+
+
 def test_serve_address_from_environment(monkeypatch):
     monkeypatch.setenv("FORGETFUL_METRICS_ADDR", "0.0.0.0")
     with new() as m:

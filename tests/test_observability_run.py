@@ -26,8 +26,9 @@ def test_prometheus_scrapes_a_running_experiment(prometheus_factory, tmp_path):
     promtool = _tool("promtool")
     pdir = shipped_policy_dir("pendulum", "g")
     port = _free_port()
-    # Prometheus first, so that it is scraping when the run's endpoint appears (a tiny run is short).
-    prom = prometheus_factory(deploy_prometheus_config({"forgetful": [f"127.0.0.1:{port}"]}))
+    # Prometheus first, so that it is scraping when the run's endpoint appears (a tiny run is short);
+    # at the shipped 5 s interval it may miss whole rounds: the run waits for one scrape at its end.
+    prom = prometheus_factory(deploy_prometheus_config({"forgetful": [f"127.0.0.1:{port}"]}, interval="5s"))
     # Ray's socket paths must stay under 107 bytes: a short private temp dir, not tmp_path
     env = {**os.environ, "RAY_TMPDIR": tempfile.mkdtemp(prefix="fgr-", dir="/tmp")}
     log = open(tmp_path / "run.log", "w")
@@ -57,6 +58,11 @@ def test_prometheus_scrapes_a_running_experiment(prometheus_factory, tmp_path):
         comp = prom.wait_for('max_over_time(forgetful_store_trajectories{run_id="prom-run"}[10m])',
                              lambda r: len(r) >= 2, timeout=30)
         assert {r["metric"]["origin_round"] for r in comp} >= {"1", "2"}
+        # the values recorded last reached Prometheus too: the run waited for its final scrape
+        prom.wait_for('max_over_time(forgetful_run_end_timestamp_seconds{run_id="prom-run"}[10m]) > 0', timeout=30)
+        gap = prom.wait_for('max_over_time(forgetful_robustness_gap{run_id="prom-run"}[10m]) >= 0',
+                            lambda r: len(r) == 2, timeout=30)
+        assert {r["metric"]["kind"] for r in gap} == {"adaptive", "baseline"}
     finally:
         if run.poll() is None:
             run.kill()

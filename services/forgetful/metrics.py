@@ -52,6 +52,41 @@ _LAG_BUCKETS = (0, 1, 2, 3, 4, 6, 8, 16)
 
 _NAN = float("nan")
 
+#: Upper bound, in seconds, on :meth:`RunMetrics.await_final_scrape`'s wait.
+FINAL_SCRAPE_MAX_WAIT = 60.0
+
+
+class _ScrapeClock:
+    """The registry as the HTTP exposition sees it, noting the time of every scrape.
+
+    Only the endpoint's reads are counted (in-process reads go to the registry itself), so the
+    time is that of Prometheus's last scrape (or a person's curl), which is what
+    :meth:`RunMetrics.await_final_scrape` needs to know whether anyone is scraping.
+    """
+
+    def __init__(self, registry: CollectorRegistry) -> None:
+        self._registry = registry
+        self._cond = threading.Condition()
+        self.last: float | None = None  # time.monotonic() of the last scrape
+
+    def _tick(self) -> None:
+        with self._cond:
+            self.last = time.monotonic()
+            self._cond.notify_all()
+
+    def collect(self):
+        self._tick()
+        return self._registry.collect()
+
+    def restricted_registry(self, names):
+        self._tick()
+        return self._registry.restricted_registry(names)
+
+    def wait_after(self, since: float, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for a scrape later than ``since``; True when one came."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self.last is not None and self.last > since, timeout)
+
 
 def policy_lag_of(round: int, weights_version: int) -> int:  # noqa: A002 - the domain word
     """Policy lag, in rounds, of a trajectory collected in ``round`` with ``weights_version``.
@@ -87,6 +122,7 @@ class RunMetrics:
         self._corrupt_tallies: dict[str, int] = {}
         self._server = None
         self._thread: threading.Thread | None = None
+        self._clock: _ScrapeClock | None = None
         r, b = self.registry, BASE_LABELS
 
         def gauge(name: str, doc: str, extra: tuple[str, ...] = ()) -> Gauge:
@@ -161,17 +197,36 @@ class RunMetrics:
         if not isinstance(port, int) or not 0 <= port <= 65535:
             raise ForgetfulError(f"--metrics-port must be an integer in 0..65535, got {port!r}")
         addr = addr or os.environ.get(ADDR_ENV) or "127.0.0.1"
+        clock = _ScrapeClock(self.registry)
         try:
-            self._server, self._thread = start_http_server(port, addr=addr, registry=self.registry)
+            self._server, self._thread = start_http_server(port, addr=addr, registry=clock)
         except OSError as e:
             raise ForgetfulError(f"cannot serve metrics on {addr}:{port}: {e.strerror or e} "
                                  "(choose another --metrics-port, or 0 for a free one)") from e
+        self._clock = clock
         return int(self._server.server_port)
 
     @property
     def port(self) -> int | None:
         """The port being served, or None."""
         return None if self._server is None else int(self._server.server_port)
+
+    def await_final_scrape(self, max_wait: float = FINAL_SCRAPE_MAX_WAIT) -> bool:
+        """Wait until the endpoint is scraped once more, at most ``max_wait`` seconds, so that what
+        was recorded last (the robustness gap, the run's end time) reaches Prometheus before the
+        run's process exits. Returns True when a scrape came after the call.
+
+        An endpoint not served, never scraped, or last scraped more than ``max_wait`` ago has
+        nobody scraping it and returns at once. The default bound covers Prometheus's default
+        scrape interval (1 minute); the shipped deployment scrapes every 5 s.
+        """
+        clock = self._clock
+        if clock is None or self._server is None or clock.last is None:
+            return False
+        now = time.monotonic()
+        if now - clock.last > max_wait:
+            return False
+        return clock.wait_after(now, float(max_wait))
 
     def stop(self) -> None:
         """Stop the HTTP exposition (idempotent). The registry and its values stay readable."""

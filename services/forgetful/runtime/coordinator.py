@@ -108,6 +108,8 @@ class Run:
                 state.metrics_port = svc.metrics_port
                 self.progress(f"metrics on http://127.0.0.1:{svc.metrics_port}/metrics")
             metrics.planned(cfg.rounds, cfg.samples_per_round)
+            if completed:  # a resumed run: what the store already holds, before its first new round
+                metrics.store_composition(store.count_by_round())
 
             import ray
 
@@ -166,6 +168,8 @@ class Run:
             metrics.robustness_gap(evaluation["robustness_gap"]["mean"],
                                    evaluation["baseline"]["robustness_gap"]["mean"])
             metrics.run_finished()
+            if svc.metrics_port is not None and metrics.await_final_scrape():
+                self.progress("metrics: the final values were scraped")
 
         result = RunResult(
             config=public_config(cfg, self.deploy), run_id=cfg.run_id,

@@ -65,6 +65,8 @@ class RoundLoop:
         metrics.trajectories_written(c.new_trajectories, c.steps)
         metrics.policy_lag(c.policy_lags())
         metrics.rollout_throughput(c.steps_per_second)
+        # the round's new data are in the store from here on, before it trains on them
+        metrics.store_composition(guard.call(r, "collect", self.store.count_by_round))
 
         self.progress(f"round {r}/{cfg.rounds}: train {cfg.estimator}")
         t1 = time.perf_counter()

@@ -217,6 +217,11 @@ def uses_context(voi: dict | None) -> bool | None:
     return float(voi.get("share_j_star_beats_default", 0.0)) >= VOI_MIN_SHARE
 
 
+def context_blind_envs(vois: dict) -> list[str]:
+    """The environments (sorted) of the cells in ``vois`` whose policy barely uses the context."""
+    return sorted({c[0] for c, v in vois.items() if uses_context(v) is False})
+
+
 def _voi_text(voi: dict | None) -> str:
     if voi is None:
         return "unknown"
@@ -356,7 +361,7 @@ def section(entries, split, held: list, diffs: list) -> list[str]:
     def ok(cell):
         return uses_context(vois.get(cell)) is not False
 
-    apart = sorted({c[0] for c, v in vois.items() if uses_context(v) is False})
+    apart = context_blind_envs(vois)
     head = ("The paper's numbers (its Section 5 tables) beside ours, in the paper's gap "
             "((J* - J_pi) / |J*|, max over a set's contexts). The paper tunes alpha on the runs it reports; "
             "'in-sample' columns do the same on ours, the held-out columns choose alpha on the selection "
@@ -381,5 +386,5 @@ def section(entries, split, held: list, diffs: list) -> list[str]:
 
 __all__ = ["CONTRADICTED", "Claim", "NOT_DETECTABLE", "PAPER_ALPHA_LSTM", "PAPER_DELETION", "PAPER_GAP",
            "PAPER_GAP_AVERAGE", "PAPER_ROWS", "PAPER_STRATEGIES", "REPRODUCED", "VOI_MIN_SHARE", "claim_label",
-           "cell_value_of_information", "claims_table", "deletion_claims", "paper_row", "section",
+           "cell_value_of_information", "claims_table", "context_blind_envs", "deletion_claims", "paper_row", "section",
            "strategy_claims", "uses_context"]

@@ -948,10 +948,10 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
                  "for all but consistent effects.")
     if not split.ok:
         head += " " + split.note + "."
-    from .paper import cell_value_of_information, uses_context
+    from .paper import cell_value_of_information, context_blind_envs, uses_context
 
     vois = cell_value_of_information(entries)
-    apart = sorted({c[0] for c, v in vois.items() if uses_context(v) is False})
+    apart = context_blind_envs(vois)
     pool_note = ("Unit resampled: an (environment, scoring seed) difference, each environment's alpha "
                  "chosen on its own selection seeds. Environments differ in scale (the paper's gap on "
                  "LunarLander is ten times the others'), so the paper's-gap pool is dominated by the "

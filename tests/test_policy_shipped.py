@@ -192,3 +192,39 @@ def test_voi_by_distance_script_agrees_with_the_stored_share() -> None:
     assert out["contexts"] == stored["n_contexts"] == sum(b["contexts"] for b in out["bands"])
     assert out["beats"] == pytest.approx(stored["share_j_star_beats_default"])
     assert 0 < out["near_ties"] < 1 and 0 <= out["beats_outside_near_ties"] <= 1
+
+
+def test_voi_by_feature_script_agrees_with_the_stored_summary() -> None:
+    """scripts/voi_by_feature.py (docs/policies.md's LunarLander breakdown) on the shipped lander:
+    its bins cover every context, and pooled back they give the stored share, J* mean and the
+    count of contexts with |J*| < 10; the row of docs/policies.md's table for the shipped lander
+    is what the script prints."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+
+    root = Path(__file__).resolve().parents[1]
+    folder = root / "services" / "forgetful" / "policies" / "lunarlander-GRAVITY_X+GRAVITY_Y"
+    run = subprocess.run([sys.executable, str(root / "scripts" / "voi_by_feature.py"), "GRAVITY_X=-5,-3,-1,1,3,5",
+                          str(folder)], capture_output=True, text=True, check=True, timeout=60)
+    out = json.loads(run.stdout)
+    data = json.loads((folder / "j_star.json").read_text())
+    stored = data["summary"]["value_of_information"]
+    bins = out["bins"]
+    n = sum(b["contexts"] for b in bins)
+    assert out["contexts"] == stored["n_contexts"] == n == 500
+    assert sum(b["beats"] * b["contexts"] for b in bins) / n == pytest.approx(stored["share_j_star_beats_default"])
+    js = np.concatenate([np.asarray(r, dtype=np.float64) for r in data["j_star"]])
+    assert sum(b["j_star_mean"] * b["contexts"] for b in bins) / n == pytest.approx(js.mean())
+    assert sum(b["abs_j_star_below_10"] for b in bins) == int((np.abs(js) < 10).sum())
+    row = "| PPO 1.2M (shipped) | " + " | ".join(
+        f"{b['j_star_mean']:.1f}, {'p10 ' if i == 0 else ''}{b['j_star_p10']:.1f}, "
+        f"{'default ' if i == 0 else ''}{b['j_default_mean']:.1f}, {100 * b['beats']:.0f}%, {b['abs_j_star_below_10']}"
+        for i, b in enumerate(bins)) + " |"
+    assert row in (root / "docs" / "policies.md").read_text()
+    bad = subprocess.run([sys.executable, str(root / "scripts" / "voi_by_feature.py"), "GRAVITY_Z=0,1",
+                          str(folder)], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and "GRAVITY_Z" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

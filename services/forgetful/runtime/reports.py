@@ -85,6 +85,8 @@ class CollectReport:
         weights_versions: estimator version each actor acted with (one entry per actor).
         actor_trajectories: trajectories of each actor.
         seconds: wall time of the phase (the store's verification included).
+        store_by_origin_round: the store's trajectories per origin round once the round's data
+            were in (the read that verified the collection).
     """
 
     round: int
@@ -95,15 +97,17 @@ class CollectReport:
     weights_versions: tuple[int, ...]
     actor_trajectories: tuple[int, ...]
     seconds: float
+    store_by_origin_round: dict = field(default_factory=dict)
 
     @classmethod
-    def of(cls, r: int, actor_reports, seconds: float) -> "CollectReport":
+    def of(cls, r: int, actor_reports, seconds: float, store_by_origin_round: dict | None = None) -> "CollectReport":
         return cls(round=r, steps=sum(x.steps for x in actor_reports),
                    trajectories=sum(x.trajectories for x in actor_reports),
                    new_trajectories=sum(x.new_trajectories for x in actor_reports),
                    ids=tuple(i for x in actor_reports for i in x.ids),
                    weights_versions=tuple(x.weights_version for x in actor_reports),
-                   actor_trajectories=tuple(x.trajectories for x in actor_reports), seconds=seconds)
+                   actor_trajectories=tuple(x.trajectories for x in actor_reports), seconds=seconds,
+                   store_by_origin_round=dict(store_by_origin_round or {}))
 
     def policy_lags(self) -> list[int]:
         """Per trajectory: how many versions behind the round's latest (``round - 1``) it acted."""

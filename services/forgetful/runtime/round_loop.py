@@ -66,7 +66,7 @@ class RoundLoop:
         metrics.policy_lag(c.policy_lags())
         metrics.rollout_throughput(c.steps_per_second)
         # the round's new data are in the store from here on, before it trains on them
-        metrics.store_composition(guard.call(r, "collect", self.store.count_by_round))
+        metrics.store_composition(c.store_by_origin_round)
 
         self.progress(f"round {r}/{cfg.rounds}: train {cfg.estimator}")
         t1 = time.perf_counter()
@@ -124,26 +124,27 @@ class RoundLoop:
         t0 = time.perf_counter()
         reports = self.guard.call(r, "collect", lambda: ray.get(
             [w.collect.remote(r, s) for w, s in zip(self.actors.workers, self.shares)]))
-        reports = self.guard.call(r, "collect", lambda: self._verify_collect(r, reports))
-        c = CollectReport.of(r, reports, time.perf_counter() - t0)
+        reports, counts = self.guard.call(r, "collect", lambda: self._verify_collect(r, reports))
+        c = CollectReport.of(r, reports, time.perf_counter() - t0, counts)
         if c.steps != self.cfg.samples_per_round or len(set(c.ids)) != len(c.ids):
             raise ForgetfulError(f"round {r} collected {c.steps} steps in {len(c.ids)} trajectories "
                                  f"({len(set(c.ids))} distinct ids); expected exactly {self.cfg.samples_per_round}")
         return c
 
-    def _verify_collect(self, r: int, reports) -> list:
+    def _verify_collect(self, r: int, reports) -> tuple[list, dict]:
         """The store must hold every trajectory the actors acknowledged for round ``r``.
 
         A Redis crash inside its fsync window can lose acknowledged writes; collection is
         deterministic and idempotent, so the missing ones are simply collected again (at most
         ``collect_attempts`` collections). A round whose boundary is already recorded (a resumed
-        run) has had its deletion applied and is not compared.
+        run) has had its deletion applied and is not compared. Returns the (possibly recollected)
+        reports and the store's trajectories per origin round that the check read.
         """
         import ray
 
         ended = [e.round for e in self.store.round_reports()]
         if r in ended:
-            return reports
+            return reports, self.store.count_by_round()
         if r > 1 and max(ended, default=0) < r - 1:
             # Redis lost round r-1's boundary while this round collected (fsync window).
             raise ForgetfulError(
@@ -153,9 +154,10 @@ class RoundLoop:
         attempts = self.faults.collect_attempts
         for attempt in range(1, attempts + 1):
             want = len({i for x in reports for i in x.ids})
-            have = int(self.store.count_by_round().get(r, 0))
+            counts = self.store.count_by_round()
+            have = int(counts.get(r, 0))
             if have == want:
-                return reports
+                return reports, counts
             if attempt == attempts:
                 break
             log.warning("round %d: the store holds %d of the %d trajectories the actors wrote (acknowledged "

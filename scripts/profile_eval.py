@@ -24,7 +24,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "services"))
 
-from forgetful.envs.contextual import make_vec  # noqa: E402
+from forgetful.envs.contextual import make_vec, steps_one_by_one  # noqa: E402
+from forgetful.errors import ForgetfulError  # noqa: E402
 from forgetful.envs.registry import get_spec  # noqa: E402
 from forgetful.envs.sampling import sample_eval  # noqa: E402
 from forgetful.estimator import online  # noqa: E402
@@ -39,7 +40,10 @@ def main(env: str = "lunarlander", arch: str = "lstm", contexts: int = 100) -> N
     torch.set_num_threads(1)
     spec = get_spec(env)
     # the environment's shipped policy with the most features (pendulum: g and l, as in the paper)
-    folder = max((d for e, _, d in shipped_policies() if e == spec.name), key=lambda d: d.name.count("+"))
+    folders = [d for e, _, d in shipped_policies() if e == spec.name]
+    if not folders:
+        raise ForgetfulError(f"no shipped policy for environment {spec.name!r}")
+    folder = max(folders, key=lambda d: d.name.count("+"))
     policy = UniversalPolicy.load(folder)
     feats = tuple(policy.features)
     ctx = sample_eval(spec.name, feats, contexts).values
@@ -56,6 +60,9 @@ def main(env: str = "lunarlander", arch: str = "lstm", contexts: int = 100) -> N
         return g
 
     probe = make_vec(env, [{f: spec.feature(f).default for f in feats}])
+    if not steps_one_by_one(probe):
+        probe.close()
+        raise ForgetfulError(f"{spec.name!r} is stepped as one batch, not one gymnasium copy at a time")
     raw_env = type(probe.envs[0].unwrapped)
     probe.close()
     raw_env.step = timed(f"environment ({raw_env.__name__}.step)", raw_env.step)
@@ -84,4 +91,7 @@ def main(env: str = "lunarlander", arch: str = "lstm", contexts: int = 100) -> N
 
 if __name__ == "__main__":
     a = sys.argv[1:]
-    main(*(a[:2]), *(int(x) for x in a[2:3]))
+    try:
+        main(*(a[:2]), *(int(x) for x in a[2:3]))
+    except (ForgetfulError, ValueError) as e:
+        sys.exit(f"profile_eval: {e}")

@@ -1,4 +1,5 @@
-"""`forgetful bench all --quick` runs and reports every figure (presence and sign only, never a time)."""
+"""`forgetful bench all --quick` runs and reports every figure, and scripts/profile_eval.py accounts
+for an evaluation's time (presence, sign and sums only, never a time)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import os
 import subprocess
 import sys
 import tempfile
+
+import pytest
 
 
 def test_bench_all_quick_reports_positive_figures(tmp_path) -> None:
@@ -79,3 +82,28 @@ def test_bench_rejects_unknown_part() -> None:
     p = subprocess.run([sys.executable, "-m", "forgetful.cli", "bench", "gpu"], capture_output=True, text=True,
                        timeout=60)
     assert p.returncode == 2 and "unknown benchmark 'gpu'" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_profile_eval_script_accounts_for_the_whole_evaluation() -> None:
+    """scripts/profile_eval.py (docs/benchmarks.md, "What bounds the evaluation"): the top-level
+    pieces and the rest add up to the evaluation's time, every piece is non-negative, and an
+    environment it cannot profile gets one line naming it."""
+    import re
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "profile_eval.py"
+    out = subprocess.run([sys.executable, str(script), "mountaincar", "mlp-narrow", "3"], capture_output=True,
+                         text=True, check=True, timeout=120).stdout
+    head = re.match(r"mountaincar mlp-narrow: 3 contexts x 10 episodes, (\d+) environment steps, (\d+) loop "
+                    r"iterations, ([\d.]+) s", out)
+    assert head is not None, out
+    assert int(head.group(1)) >= 30 and int(head.group(2)) >= 1
+    pieces = re.findall(r"^  (\S[^:]*): (-?[\d.]+) s \((-?\d+)%\)$", out, re.M)
+    names = [n for n, _, _ in pieces]
+    assert {"environment (MountainCarEnv.step)", "estimator (estimate)", "policy (act)"} <= set(names)
+    assert names[-1].startswith("the rest")
+    assert all(float(s) >= 0 for _, s, _ in pieces)
+    assert sum(float(s) for _, s, _ in pieces) == pytest.approx(float(head.group(3)), abs=0.02 * len(pieces))
+    bad = subprocess.run([sys.executable, str(script), "pendulum", "lstm", "3"], capture_output=True, text=True,
+                         timeout=120)
+    assert bad.returncode == 1 and "'pendulum'" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

@@ -25,15 +25,16 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "services"))
 
 from forgetful.envs.contextual import make_vec, steps_one_by_one  # noqa: E402
-from forgetful.errors import ForgetfulError  # noqa: E402
 from forgetful.envs.registry import get_spec  # noqa: E402
 from forgetful.envs.sampling import sample_eval  # noqa: E402
+from forgetful.errors import ForgetfulError  # noqa: E402
 from forgetful.estimator import online  # noqa: E402
 from forgetful.estimator.models import build  # noqa: E402
 from forgetful.evaluate.returns import evaluate_returns  # noqa: E402
 from forgetful.policy.shipped import shipped_policies  # noqa: E402
 from forgetful.policy.universal import UniversalPolicy  # noqa: E402
 from forgetful.rollout.worker import estimator_identity  # noqa: E402
+from forgetful.runtime.config import RunConfig  # noqa: E402
 
 
 def main(env: str = "lunarlander", arch: str = "lstm", contexts: int = 100) -> None:
@@ -74,7 +75,7 @@ def main(env: str = "lunarlander", arch: str = "lstm", contexts: int = 100) -> N
     prov.estimate = timed("estimator (estimate)", prov.estimate)
     prov.observe = timed("estimator (observe)", prov.observe)
     type(policy).act = timed("policy (act)", type(policy).act)
-    ident = estimator_identity("profile", env, feats, arch, 4 if arch.startswith("mlp") else 1, policy)
+    ident = estimator_identity("profile", env, feats, arch, RunConfig().history, policy)  # a run's default window
     torch.manual_seed(0)
     model = build(ident.spec)
     t0 = time.perf_counter()

@@ -46,12 +46,15 @@ def test_transcribed_numbers_equal_the_papers_tables() -> None:
         assert tuple(float(v) for v in re.findall(r"([0-9]+\.[0-9]+)", line)) == paper.PAPER_DELETION[est], est
 
 
-def _artifact(root: Path, share: float) -> tuple[str, str]:
-    """A policy folder whose J* beats the default context on ``share`` of 100 contexts."""
-    d = root / f"policy-{share}"
+def _artifact(root: Path, share: float, j_star_near_zero: bool = False) -> tuple[str, str]:
+    """A policy folder whose J* beats the default context on ``share`` of 100 contexts (and, with
+    ``j_star_near_zero``, whose J* is 0.5 at the first context, -100 elsewhere)."""
+    d = root / f"policy-{share}{'-near-zero' if j_star_near_zero else ''}"
     d.mkdir(parents=True)
-    (d / "manifest.json").write_text(json.dumps({"format": "test", "share": share}))
+    (d / "manifest.json").write_text(json.dumps({"format": "test", "share": share, "near_zero": j_star_near_zero}))
     js = np.full((1, 100), -100.0)
+    if j_star_near_zero:
+        js[0, 0] = 0.5
     jd = np.where(np.arange(100) < share * 100, -150.0, -90.0)[None]
     (d / "j_star.json").write_text(json.dumps({"j_star": js.tolist(), "j_default": jd.tolist(),
                                                "j_random": np.full((1, 100), -1000.0).tolist()}))
@@ -123,6 +126,54 @@ def test_claims_are_read_from_intervals_and_context_blind_cells_stay_apart(tmp_p
     assert len(alpha_rows) == 2 and alpha_rows[0].startswith("| pendulum") and alpha_rows[1].startswith("| acrobot")
     line = next(x for x in md.splitlines() if x.startswith(f"| {lstm.text} |"))
     assert line.endswith("| reproduced |") and "0.43 vs 0.50 (-0.07)" in line
+
+
+def test_a_policy_whose_j_star_nears_zero_stays_out_of_the_papers_gap_claims_only(tmp_path) -> None:
+    """The paper's gap divides by abs J*: where the policy's J* comes within 10 of 0 (LunarLander's
+    shipped lander), that gap has no scale, so its cells are marked and left out of the averages
+    and claims in the paper's gap, and pooled in the normalised gap's claims."""
+    uses = _artifact(tmp_path / "art", 0.9)
+    near_zero = _artifact(tmp_path / "art", 0.9, j_star_near_zero=True)
+    res = tmp_path / "res"
+    planted = {  # (env, features, policy): {alpha: (paper's gap per seed, normalised gap per seed)}
+        ("pendulum", ("g", "l"), uses): {1.0: ([1.0, 1.0, 1.0, 1.0, 1.1], [0.5] * 5),
+                                         0.5: ([0.5, 0.6, 0.5, 0.4, 0.5], [0.3, 0.3, 0.3, 0.25, 0.3])},
+        # deletion raises the paper's gap tenfold here and lowers the normalised gap
+        ("lunarlander", ("GRAVITY_X", "GRAVITY_Y"), near_zero): {
+            1.0: ([10.0, 10.0, 10.0, 10.0, 10.5], [0.5] * 5), 0.5: ([90.0, 91.0, 90.0, 92.0, 93.0], [0.2] * 5)},
+    }
+    for (env, feats, pol), by_alpha in planted.items():
+        for a, (gaps, norms) in by_alpha.items():
+            for s, (g, n) in enumerate(zip(gaps, norms)):
+                _plant(res, env=env, features=feats, estimator="lstm", alpha=a, seed=s, gap=g, protocol="fixed-steps",
+                       policy={"dir": pol[0], "digest": pol[1], "algo": "ppo"},
+                       normalised_gap={"mean": n, "std": 0.0, "per_set": [n] * 5})
+    es = load_results(res)
+    split = seed_split(es)
+    vois = paper.cell_value_of_information(es)
+    assert sorted(paper.paper_gap_scaled(v) for v in vois.values()) == [False, True]
+    assert paper.near_zero_envs(vois) == ["lunarlander (GRAVITY_X,GRAVITY_Y)"]
+    lstm = "deletion (best alpha < 1) lowers the gap of lstm against alpha = 1"
+    gap_claim = {c.text: c for c in paper.deletion_claims(held_out(es, split, "gap"), paper.pooled_in(vois, "gap"))}[lstm]
+    assert gap_claim.label == paper.REPRODUCED and gap_claim.interval.n == 2  # pendulum's two scoring seeds only
+    ungated = {c.text: c for c in paper.deletion_claims(held_out(es, split, "gap"), lambda c: True)}[lstm]
+    assert ungated.label != paper.REPRODUCED  # pooled in, the lander's paper's gap would swamp the verdict
+    norm_claim = {c.text: c for c in paper.deletion_claims(held_out(es, split, "norm"), paper.pooled_in(vois, "norm"))}[lstm]
+    assert norm_claim.label == paper.REPRODUCED and norm_claim.interval.n == 4  # both environments
+    build_report(res)
+    md = (res / "tables.md").read_text()
+    row = next(x for x in md.splitlines() if x.startswith("| lunarlander (GRAVITY_X,GRAVITY_Y) · policy ")
+               and "| fixed-steps | lstm |" in x)
+    assert "| 90% (min abs J* 0.5: not averaged) |" in row
+    effect = md.split("### Effect of deletion per estimator")[1].split("###")[0]
+    assert next(x for x in effect.splitlines() if x.startswith("| fixed-steps | lstm |")).endswith("| pendulum |")
+    for name, n_env in (("paper's gap", "1"), ("normalised gap", "2")):
+        pool = md.split(f"### Pooled over environments ({name})")[1].split("###")[0]
+        assert next(x for x in pool.splitlines() if x.startswith("| fixed-steps | lstm |")).split(" | ")[2] == n_env
+    assert "of 0 (that gap divides by abs J*) (here: lunarlander (GRAVITY_X,GRAVITY_Y))." in md
+    norm_part = md.split("### The paper's claims, checked in the normalised gap")[1].split("##")[0]
+    line = next(x for x in norm_part.splitlines() if x.startswith(f"| {lstm} |"))
+    assert "over 2 environment(s)" in line and line.endswith("| reproduced |"), line
 
 
 def test_claims_never_pool_one_environment_across_training_protocols(tmp_path) -> None:

@@ -17,6 +17,13 @@ An environment whose policy barely uses the context cannot show an estimator eff
 policy's J* beats the default context's return on fewer than :data:`VOI_MIN_SHARE` of the
 evaluation contexts (``value_of_information`` of the artifact, issue "Universal policies") is shown
 apart and left out of every pooled claim.
+
+The paper's gap divides by |J*|, so a policy whose J* comes near 0 at some evaluation context gives
+that gap no scale: one such context sets a set's maximum at whatever size the division makes it. A
+cell whose policy's ``min_abs_j_star`` is below :data:`PAPER_GAP_MIN_ABS_J_STAR` (the bound issue
+"Universal policies" sets for LunarLander's acceptance for that reason) is shown and marked, and left
+out of the averages and claims in the paper's gap; the claims are also checked in the normalised gap
+((J* - J_pi) / (J* - J_random), bounded by the policy's own range), where such cells are pooled.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ from .stats import HELPS, HURTS, NO_DIFF, Interval, paired_interval
 
 REPRODUCED, CONTRADICTED, NOT_DETECTABLE = "reproduced", "contradicted", "not detectable at this power"
 VOI_MIN_SHARE = 0.70  # the acceptance threshold for acrobot and mountaincar in docs/policies.md
+PAPER_GAP_MIN_ABS_J_STAR = 10.0  # issue "Universal policies": LunarLander's acceptance, min |J*| >= 10
 
 # The paper's feature names for our four classic-control cells (its rows are unordered pairs).
 PAPER_ROWS = {
@@ -142,10 +150,11 @@ def deletion_claims(held: list, voi_ok) -> list[Claim]:
     return out
 
 
-def strategy_claims(diffs: list, voi_ok) -> list[Claim]:
+def strategy_claims(diffs: list, voi_ok, metric: str = "gap") -> list[Claim]:
     """Per training protocol and estimator of the paper's strategy table: each of stale and uniform
     against random at alpha 0.8, pooled over our environments whose policy uses the context (unit:
-    environment x seed; one protocol at a time, as for deletion)."""
+    environment x seed; one protocol at a time, as for deletion), in ``metric`` ("gap": the paper's,
+    "norm": normalised)."""
     out = []
     protocols = sorted({r.cell[1] for r in diffs}) or [""]
     for protocol in protocols:
@@ -156,7 +165,7 @@ def strategy_claims(diffs: list, voi_ok) -> list[Claim]:
                 n_env = 0
                 for r in diffs:
                     if (r.cell[1] == protocol and r.estimator == est and r.strategy == s
-                            and abs(r.alpha - 0.8) < 1e-9 and r.metric == "gap" and voi_ok(r.cell) and r.pairs):
+                            and abs(r.alpha - 0.8) < 1e-9 and r.metric == metric and voi_ok(r.cell) and r.pairs):
                         d += [b - a for a, b in r.pairs]
                         n_env += 1
                 diff = row[s] - row["random"]
@@ -222,11 +231,37 @@ def context_blind_envs(vois: dict) -> list[str]:
     return sorted({c[0] for c, v in vois.items() if uses_context(v) is False})
 
 
+def paper_gap_scaled(voi: dict | None) -> bool | None:
+    """False where the policy's J* comes within :data:`PAPER_GAP_MIN_ABS_J_STAR` of 0 at some
+    evaluation context (the paper's gap, which divides by |J*|, has no scale there); None if unknown."""
+    if voi is None or voi.get("min_abs_j_star") is None:
+        return None
+    return float(voi["min_abs_j_star"]) >= PAPER_GAP_MIN_ABS_J_STAR
+
+
+def near_zero_envs(vois: dict) -> list[str]:
+    """The environments (sorted) whose policy uses the context but whose J* comes near 0."""
+    return sorted({c[0] for c, v in vois.items() if uses_context(v) is not False and paper_gap_scaled(v) is False})
+
+
+def pooled_in(vois: dict, metric: str = "gap"):
+    """The gate of every average and pooled claim in ``metric``: a cell enters if its policy uses the
+    context and, in the paper's gap, if that gap has a scale there (:func:`paper_gap_scaled`)."""
+    def ok(cell) -> bool:
+        v = vois.get(cell)
+        return uses_context(v) is not False and (metric != "gap" or paper_gap_scaled(v) is not False)
+    return ok
+
+
 def _voi_text(voi: dict | None) -> str:
     if voi is None:
         return "unknown"
     share = float(voi["share_j_star_beats_default"])
-    return f"{100 * share:.0f}%" + ("" if share >= VOI_MIN_SHARE else " (barely uses it: shown apart)")
+    if share < VOI_MIN_SHARE:
+        return f"{100 * share:.0f}% (barely uses it: shown apart)"
+    if paper_gap_scaled(voi) is False:
+        return f"{100 * share:.0f}% (min abs J* {float(voi['min_abs_j_star']):.1f}: not averaged)"
+    return f"{100 * share:.0f}%"
 
 
 # -- tables ------------------------------------------------------------------------------------
@@ -292,7 +327,7 @@ def alpha_table(entries, vois: dict, estimator: str = "lstm") -> str:
 
 def deletion_table(entries, vois: dict) -> str:
     """The paper's effect-of-deletion table computed the paper's way on our runs: per estimator, the
-    mean over environments (those whose policy uses the context) of the in-sample best alpha < 1
+    mean over environments (those :func:`pooled_in` the paper's gap) of the in-sample best alpha < 1
     and of alpha 1."""
     from .report import DASH, ESTIMATOR_ORDER, _table
 
@@ -301,7 +336,7 @@ def deletion_table(entries, vois: dict) -> str:
         for est in ESTIMATOR_ORDER:
             best, one, used = [], [], []
             for cell in sorted({e.cell for e in entries if e.protocol == proto}):
-                if uses_context(vois.get(cell)) is False:
+                if not pooled_in(vois)(cell):
                     continue
                 es = [e for e in entries if e.cell == cell and e.estimator == est and e.as_random]
                 m = {a: float(np.mean([e.gap for e in es if e.alpha_key == a])) for a in {e.alpha_key for e in es}}
@@ -330,7 +365,7 @@ def strategies_table(entries, vois: dict) -> str:
             per = {s: [] for s in ours_s}
             used = []
             for cell in sorted({e.cell for e in entries if e.protocol == proto}):
-                if uses_context(vois.get(cell)) is False:
+                if not pooled_in(vois)(cell):
                     continue
                 here = [e for e in entries if e.cell == cell and e.estimator == est]
                 m = {s: [e.gap for e in here if e.deletion == s and (s == "adaptive" or abs(e.alpha - 0.8) < 1e-9)]
@@ -354,14 +389,11 @@ def strategies_table(entries, vois: dict) -> str:
                    "age-weighted (ours)", "adaptive (ours)", "our environments"], rows)
 
 
-def section(entries, split, held: list, diffs: list) -> list[str]:
-    """The report's "beside the paper" part: its tables and claims, as Markdown blocks."""
+def section(entries, split, held: list, diffs: list, held_norm: list, diffs_norm: list) -> list[str]:
+    """The report's "beside the paper" part: its tables and claims, as Markdown blocks (``held`` and
+    ``diffs``: held-out and strategy differences in the paper's gap; ``*_norm``: normalised)."""
     vois = cell_value_of_information(entries)
-
-    def ok(cell):
-        return uses_context(vois.get(cell)) is not False
-
-    apart = context_blind_envs(vois)
+    apart, near_zero = context_blind_envs(vois), near_zero_envs(vois)
     head = ("The paper's numbers (its Section 5 tables) beside ours, in the paper's gap "
             "((J* - J_pi) / |J*|, max over a set's contexts). The paper tunes alpha on the runs it reports; "
             "'in-sample' columns do the same on ours, the held-out columns choose alpha on the selection "
@@ -369,22 +401,34 @@ def section(entries, split, held: list, diffs: list) -> list[str]:
             f"default context on fewer than {100 * VOI_MIN_SHARE:.0f}% of the evaluation contexts barely "
             "uses the context, so no estimator can matter there: such cells are listed last, marked, and "
             "left out of every average and pooled claim"
-            + (f" (here: {', '.join(apart)})." if apart else "."))
+            + (f" (here: {', '.join(apart)})." if apart else ".")
+            + f" A cell whose policy's J* comes within {PAPER_GAP_MIN_ABS_J_STAR:g} of 0 at some evaluation "
+            "context (min abs J*) gives the paper's gap, which divides by abs J*, no scale: it is marked and "
+            "left out of the averages and claims in the paper's gap, and pooled in the normalised gap's claims"
+            + (f" (here: {', '.join(near_zero)})." if near_zero else "."))
     claims_head = ("Each claim: the paper's number, ours as a 95% paired bootstrap interval (held-out "
                    "alpha for deletion, every seed for strategies; unit: environment x seed, pooled over "
-                   "the environments whose policy uses the context), and the verdict: 'reproduced' where "
+                   "the environments whose policy uses the context and whose J* stays away from 0), and the verdict: 'reproduced' where "
                    "the whole interval is on the paper's side of 0, 'contradicted' where it is wholly on "
                    "the other side, 'not detectable at this power' where it contains 0.")
+    norm_head = ("The same claims (the paper's direction, its numbers in its own gap) with our differences in the "
+                 "normalised gap ((J* - J_pi) / (J* - J_random), max over a set's contexts), comparable across "
+                 "environments, pooled over every environment whose policy uses the context"
+                 + (f", {', '.join(near_zero)} included." if near_zero else "."))
     return ["## Beside the paper", head,
             "### Robustness gap per environment and estimator (the paper's main table)", gap_table(entries, held, vois),
             "### Alpha tuning, UP(lstm) (the paper's alpha table; mean over seeds)", alpha_table(entries, vois),
             "### Effect of deletion per estimator (the paper's way: in-sample best alpha)", deletion_table(entries, vois),
             "### Deletion strategies at alpha 0.8 (mean over environments)", strategies_table(entries, vois),
             "### The paper's claims, checked", claims_head,
-            claims_table(deletion_claims(held, ok) + strategy_claims(diffs, ok))]
+            claims_table(deletion_claims(held, pooled_in(vois, "gap")) + strategy_claims(diffs, pooled_in(vois, "gap"))),
+            "### The paper's claims, checked in the normalised gap", norm_head,
+            claims_table(deletion_claims(held_norm, pooled_in(vois, "norm"))
+                         + strategy_claims(diffs_norm, pooled_in(vois, "norm"), "norm"))]
 
 
 __all__ = ["CONTRADICTED", "Claim", "NOT_DETECTABLE", "PAPER_ALPHA_LSTM", "PAPER_DELETION", "PAPER_GAP",
-           "PAPER_GAP_AVERAGE", "PAPER_ROWS", "PAPER_STRATEGIES", "REPRODUCED", "VOI_MIN_SHARE", "claim_label",
-           "cell_value_of_information", "claims_table", "context_blind_envs", "deletion_claims", "paper_row", "section",
+           "PAPER_GAP_AVERAGE", "PAPER_GAP_MIN_ABS_J_STAR", "PAPER_ROWS", "PAPER_STRATEGIES", "REPRODUCED",
+           "VOI_MIN_SHARE", "claim_label", "cell_value_of_information", "claims_table", "context_blind_envs",
+           "deletion_claims", "near_zero_envs", "paper_gap_scaled", "paper_row", "pooled_in", "section",
            "strategy_claims", "uses_context"]

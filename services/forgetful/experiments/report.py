@@ -925,7 +925,8 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
     ]
     from .paper import section
 
-    parts += section(entries, split, held_out(entries, split, "gap"), strategy_diffs(entries, "gap"))
+    parts += section(entries, split, held_out(entries, split, "gap"), strategy_diffs(entries, "gap"),
+                     held_out(entries, split, "norm"), strategy_diffs(entries, "norm"))
     parts += [
         "## Robustness gap per environment, estimator, deletion and alpha",
         main_table(entries),
@@ -948,23 +949,26 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
                  "for all but consistent effects.")
     if not split.ok:
         head += " " + split.note + "."
-    from .paper import cell_value_of_information, context_blind_envs, uses_context
+    from .paper import PAPER_GAP_MIN_ABS_J_STAR, cell_value_of_information, context_blind_envs, near_zero_envs, pooled_in
 
     vois = cell_value_of_information(entries)
-    apart = context_blind_envs(vois)
+    apart, near_zero = context_blind_envs(vois), near_zero_envs(vois)
     pool_note = ("Unit resampled: an (environment, scoring seed) difference, each environment's alpha "
                  "chosen on its own selection seeds. Environments differ in scale (the paper's gap on "
-                 "LunarLander is ten times the others'), so the paper's-gap pool is dominated by the "
+                 "LunarLander is many times the others'), so the paper's-gap pool is dominated by the "
                  "largest; the normalised gap is comparable across environments. Environments whose "
                  "policy barely uses the context are left out of the pool"
-                 + (f" (here: {', '.join(apart)})." if apart else "."))
+                 + (f" (here: {', '.join(apart)})." if apart else ".")
+                 + f" The paper's-gap pool also leaves out environments whose policy's J* comes within "
+                 f"{PAPER_GAP_MIN_ABS_J_STAR:g} of 0 (that gap divides by abs J*)"
+                 + (f" (here: {', '.join(near_zero)})." if near_zero else "."))
     for metric, name in METRICS.items():
         rows = held_out(entries, split, metric)
         parts += [f"## Effect of deletion, held out ({name}): best alpha < 1 against alpha = 1 (random deletion)",
                   head, held_out_table(rows),
                   f"### Pooled over environments ({name})",
                   pool_note,
-                  pooled_table(rows, lambda cell: uses_context(vois.get(cell)) is not False),
+                  pooled_table(rows, pooled_in(vois, metric)),
                   f"### Every split of the seeds ({name})",
                   f"The same held-out verdict (unit: seed) under every way of choosing {len(split.select)} "
                   "selection seeds from the seeds present, the rest scoring. The splits reuse the same runs, "

@@ -412,4 +412,9 @@ PAPER_SCALE_CELLS: list[tuple[str, str]] = [
      "| +0.024 [-0.071, +0.104] over 2 environment(s) | not detectable at this power |"),
     ("| deletion (best alpha < 1) lowers the gap of lstm against alpha = 1 (authors) |",
      "| -0.090 [-0.138, -0.043] over 1 environment(s) | reproduced |"),
+    ("| lunarlander (GRAVITY_X,GRAVITY_Y) · policy c83f99e5 | fixed-steps | lstm |",
+     "| 90% (min abs J* 0.2: not averaged) | 0.56 ± 0.09 | 1 | 27.34 ± 11.68 |"),
+    # the normalised gap's claims table (the paper's-gap table has the same row prefix)
+    ("| deletion (best alpha < 1) lowers the gap of lstm against alpha = 1 (fixed-steps) |",
+     "| -0.072 [-0.129, -0.017] over 3 environment(s) | reproduced |"),
 ]

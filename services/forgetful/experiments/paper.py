@@ -411,6 +411,8 @@ def section(entries, split, held: list, diffs: list, held_norm: list, diffs_norm
                    "the environments whose policy uses the context and whose J* stays away from 0), and the verdict: 'reproduced' where "
                    "the whole interval is on the paper's side of 0, 'contradicted' where it is wholly on "
                    "the other side, 'not detectable at this power' where it contains 0.")
+    norm = (deletion_claims(held_norm, pooled_in(vois, "norm"))
+            + strategy_claims(diffs_norm, pooled_in(vois, "norm"), "norm"))
     norm_head = ("The same claims (the paper's direction, its numbers in its own gap) with our differences in the "
                  "normalised gap ((J* - J_pi) / (J* - J_random), max over a set's contexts), comparable across "
                  "environments, pooled over every environment whose policy uses the context"
@@ -422,9 +424,10 @@ def section(entries, split, held: list, diffs: list, held_norm: list, diffs_norm
             "### Deletion strategies at alpha 0.8 (mean over environments)", strategies_table(entries, vois),
             "### The paper's claims, checked", claims_head,
             claims_table(deletion_claims(held, pooled_in(vois, "gap")) + strategy_claims(diffs, pooled_in(vois, "gap"))),
-            "### The paper's claims, checked in the normalised gap", norm_head,
-            claims_table(deletion_claims(held_norm, pooled_in(vois, "norm"))
-                         + strategy_claims(diffs_norm, pooled_in(vois, "norm"), "norm"))]
+            "### The paper's claims, checked in the normalised gap"] + (
+        [norm_head, claims_table(norm)] if any(c.interval for c in norm) else
+        ["No run here carries its estimator's normalised gap (`normalised_gap` in `result.json`, or an "
+         "`eval` list to recompute it from), so these claims cannot be checked in it."])
 
 
 __all__ = ["CONTRADICTED", "Claim", "NOT_DETECTABLE", "PAPER_ALPHA_LSTM", "PAPER_DELETION", "PAPER_GAP",

@@ -241,16 +241,22 @@ def _forward_fns(model: nn.Module, recurrent: bool):
     return rnn
 
 
-#: time steps per iteration of the recurrent scans: 8 tripled the compile time (4 s to 13 s a
-#: chunk shape) and gave no measurable speed (1.39 against 1.52 ms a step for the LSTM)
+#: time steps per iteration of the GRU's scans: 8 tripled the compile time (4 s to 13 s a chunk
+#: shape) and gave no measurable speed (1.39 against 1.52 ms a step, measured on the LSTM's
+#: earlier scans, which carried eight arrays a step)
 UNROLL = 1
+#: the LSTM's scans carry three arrays a step forward and four back; unrolled 4 steps an iteration
+#: they ran 1.15-1.2x faster than the eight-array scans at unroll 1 (docs/benchmarks.md)
+LSTM_UNROLL = 4
 
 
 def _lstm_seq():
     """``hs = seq(w_hh, b_hh, gi)``: torch's one-layer LSTM from zero state over the projected
-    inputs ``gi`` (T, B, 4H) (gate order i, f, g, o), with a hand-written backward pass (BPTT):
-    the reverse scan carries only (dh, dc) and does one (B, 4H) x (4H, H) product per step; the
-    weight gradients are one product over all steps afterwards."""
+    inputs ``gi`` (T, B, 4H) (gate order i, f, g, o), with a hand-written backward pass (BPTT).
+    The forward scan keeps h, c and the four gate activations of each step; everything of the
+    backward pass that does not depend on its carry is computed over all steps at once, so the
+    reverse scan carries only (dh, dc) and does one elementwise product and one (B, 4H) x (4H, H)
+    product per step; the weight gradients are one product over all steps afterwards."""
     jax, jnp = _import_jax()
     sig = jax.nn.sigmoid
 
@@ -261,13 +267,14 @@ def _lstm_seq():
         def cell(carry, g_in):
             h, c = carry
             g = g_in + h @ w_t + b_hh
-            i, f, gg, o = sig(g[:, :H]), sig(g[:, H:2 * H]), jnp.tanh(g[:, 2 * H:3 * H]), sig(g[:, 3 * H:])
+            s = sig(g)
+            i, f, o = s[:, :H], s[:, H:2 * H], s[:, 3 * H:]
+            gg = jnp.tanh(g[:, 2 * H:3 * H])
             c_new = f * c + i * gg
-            tc = jnp.tanh(c_new)
-            h_new = o * tc
-            return (h_new, c_new), (h_new, h, c, i, f, gg, o, tc)
+            h_new = o * jnp.tanh(c_new)
+            return (h_new, c_new), (h_new, c_new, jnp.concatenate([i, f, gg, o], axis=-1))
         z = jnp.zeros((gi.shape[1], H), gi.dtype)
-        _, res = jax.lax.scan(cell, (z, z), gi, unroll=UNROLL)
+        _, res = jax.lax.scan(cell, (z, z), gi, unroll=LSTM_UNROLL)
         return res
 
     @jax.custom_vjp
@@ -275,23 +282,30 @@ def _lstm_seq():
         return forward(w_hh, b_hh, gi)[0]
 
     def fwd(w_hh, b_hh, gi):
-        res = forward(w_hh, b_hh, gi)
-        return res[0], (w_hh, res[1:])
+        hs, cs, acts = forward(w_hh, b_hh, gi)
+        return hs, (w_hh, hs, cs, acts)
 
     def bwd(saved, d_hs):
-        w_hh, (h_prev, c_prev, i, f, gg, o, tc) = saved
+        w_hh, hs, cs, acts = saved
         H = w_hh.shape[1]
+        zero = jnp.zeros_like(hs[:1])
+        h_prev, c_prev = jnp.concatenate([zero, hs[:-1]]), jnp.concatenate([zero, cs[:-1]])
+        i, f, gg, o = acts[..., :H], acts[..., H:2 * H], acts[..., 2 * H:3 * H], acts[..., 3 * H:]
+        tc = jnp.tanh(cs)
+        dc_from_dh = o * (1.0 - tc * tc)  # dc += dh * this
+        # d(pre-activation) = [dc, dc, dc, dh] * this, gate by gate
+        gate = jnp.concatenate([gg * i * (1.0 - i), c_prev * f * (1.0 - f), i * (1.0 - gg * gg),
+                                tc * o * (1.0 - o)], axis=-1)
 
         def cell(carry, xs):
             dh_next, dc_next = carry
-            dh_out, cp, i, f, gg, o, tc = xs
+            dh_out, dc_dh, gate_t, f_t = xs
             dh = dh_out + dh_next
-            dc = dc_next + dh * o * (1.0 - tc * tc)
-            da = jnp.concatenate([dc * gg * i * (1.0 - i), dc * cp * f * (1.0 - f),
-                                  dc * i * (1.0 - gg * gg), dh * tc * o * (1.0 - o)], axis=-1)
-            return (da @ w_hh, dc * f), da
+            dc = dc_next + dh * dc_dh
+            da = jnp.concatenate([dc, dc, dc, dh], axis=-1) * gate_t
+            return (da @ w_hh, dc * f_t), da
         z = jnp.zeros((d_hs.shape[1], H), d_hs.dtype)
-        _, da = jax.lax.scan(cell, (z, z), (d_hs, c_prev, i, f, gg, o, tc), reverse=True, unroll=UNROLL)
+        _, da = jax.lax.scan(cell, (z, z), (d_hs, dc_from_dh, gate, f), reverse=True, unroll=LSTM_UNROLL)
         d_w = jnp.einsum("tbg,tbh->gh", da, h_prev)
         return d_w, da.sum((0, 1)), da
     seq.defvjp(fwd, bwd)

@@ -925,8 +925,11 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
     ]
     from .paper import section
 
-    parts += section(entries, split, held_out(entries, split, "gap"), strategy_diffs(entries, "gap"),
-                     held_out(entries, split, "norm"), strategy_diffs(entries, "norm"))
+    # each metric's held-out rows and strategy differences (bootstraps) are computed once, for the
+    # "beside the paper" part and for the tables below
+    held = {metric: held_out(entries, split, metric) for metric in METRICS}
+    diffs = {metric: strategy_diffs(entries, metric) for metric in METRICS}
+    parts += section(entries, split, held["gap"], diffs["gap"], held["norm"], diffs["norm"])
     parts += [
         "## Robustness gap per environment, estimator, deletion and alpha",
         main_table(entries),
@@ -963,7 +966,7 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
                  f"{PAPER_GAP_MIN_ABS_J_STAR:g} of 0 (that gap divides by abs J*)"
                  + (f" (here: {', '.join(near_zero)})." if near_zero else "."))
     for metric, name in METRICS.items():
-        rows = held_out(entries, split, metric)
+        rows = held[metric]
         parts += [f"## Effect of deletion, held out ({name}): best alpha < 1 against alpha = 1 (random deletion)",
                   head, held_out_table(rows),
                   f"### Pooled over environments ({name})",
@@ -988,9 +991,9 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
                        "matched uniform (it sampled a fraction alpha of everything collected, so it saw "
                        "more data than random).")
     parts += ["## Deletion strategies, paired against random (paper's gap)", strat_head,
-              strategy_diff_table(strategy_diffs(entries, "gap")),
+              strategy_diff_table(diffs["gap"]),
               "## Deletion strategies, paired against random (normalised gap)",
-              strategy_diff_table(strategy_diffs(entries, "norm")),
+              strategy_diff_table(diffs["norm"]),
               "## Deletion strategies (mean over environments that have all three; descriptive)",
               strategy_table(entries),
               "## Training amount per round",

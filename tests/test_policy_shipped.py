@@ -154,6 +154,27 @@ def test_policy_check_measured_level(folder, thresholds):
         "share_j_star_beats_default", "mean_gain_over_default", "min_abs_j_star"}
 
 
+@pytest.mark.parametrize("env,feats,folder", _params(False))
+def test_policy_check_gives_the_wilson_interval_of_the_share(env, feats, folder):
+    """The share's 95% interval, recomputed here with the Wilson formula from the stored tables."""
+    import json
+    import math
+
+    data = json.loads((folder / "j_star.json").read_text())
+    n = sum(len(r) for r in data["j_star"])
+    p = _own_value_of_information(data)["share_j_star_beats_default"]
+    z = 1.959963984540054  # the normal's 97.5% quantile
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    r = _check(folder, {}, "--json")
+    assert r.exit_code == 0, r.output
+    lo, hi = json.loads(r.stdout)["share_j_star_beats_default_ci95"]
+    assert (lo, hi) == (pytest.approx(centre - half, abs=1e-9), pytest.approx(centre + half, abs=1e-9))
+    assert lo < p < hi
+    text = _check(folder, {}).stdout
+    assert f"95% interval (Wilson, over contexts): [{lo:.4g}, {hi:.4g}]" in text
+
+
 def test_policy_check_recomputes_when_missing_and_fails_in_one_line(tmp_path):
     import json
     import shutil

@@ -97,16 +97,21 @@ def policy_check_cmd(
     min_abs_j_star: Optional[float] = typer.Option(None, "--min-abs-j-star", help="Least |J*| of any context."),
     min_gain: Optional[float] = typer.Option(None, "--min-gain", help="Least mean_gain_over_default."),
 ) -> None:
-    """Print an artifact's value of information (recomputed from j_star.json when not stored);
-    exit 1 with one line when it misses a threshold given by a flag."""
-    from .value import artifact_value, failures
+    """Print an artifact's value of information (recomputed from j_star.json when not stored)
+    and the 95% interval of its share of contexts where J* beats the default; exit 1 with one line
+    when it misses a threshold given by a flag (thresholds apply to the measured values)."""
+    from .value import artifact_share_interval, artifact_value, failures
 
     voi, recomputed = artifact_value(folder)
+    ci = list(artifact_share_interval(folder))
     if as_json:
-        typer.echo(json.dumps({"folder": str(folder), "recomputed": recomputed, "value_of_information": voi}))
+        typer.echo(json.dumps({"folder": str(folder), "recomputed": recomputed, "value_of_information": voi,
+                               "share_j_star_beats_default_ci95": ci}))
     else:
         for k, v in voi.items():
             typer.echo(f"{k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}")
+            if k == "share_j_star_beats_default":
+                typer.echo(f"  95% interval (Wilson, over contexts): [{ci[0]:.4g}, {ci[1]:.4g}]")
         if recomputed:
             typer.echo("(recomputed from j_star.json: the stored summary has no value_of_information)")
     bad = failures(voi, min_share_beats_default, min_j_star_mean, min_abs_j_star, min_gain)

@@ -10,6 +10,11 @@ random-policy returns, one number per evaluation set and context), never by new 
   counted in ``n_gain_undefined``; where J* is barely above J_random (MountainCar's -200 floor) the
   ratio explodes, so ``median_gain_over_default`` is given beside it;
 - ``min_abs_j_star``: min |J*(c)| (a robustness gap divides by |J*|; near 0 it explodes).
+
+Beside the summary, :func:`share_interval` gives the share's 95% Wilson interval: the evaluation
+contexts are independent draws, each a win for J* or not, so the share is a binomial proportion
+(500 contexts: about +-3.5 points), and an acceptance threshold inside the interval is neither met
+nor missed beyond the sampling of contexts.
 """
 
 from __future__ import annotations
@@ -44,6 +49,18 @@ def value_of_information(j_star: Any, j_default: Any, j_random: Any) -> dict[str
             "n_contexts": int(js.size), "n_gain_undefined": int((~ok).sum())}
 
 
+def share_interval(j_star: Any, j_default: Any, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson interval (``scipy.stats.binomtest``) of ``share_j_star_beats_default``."""
+    from scipy.stats import binomtest
+
+    js = np.asarray(j_star, dtype=np.float64).ravel()
+    jd = np.asarray(j_default, dtype=np.float64).ravel()
+    if js.shape != jd.shape or js.size == 0:
+        raise ForgetfulError(f"J* and default tables must be equal and non-empty; got {js.size}, {jd.size} contexts")
+    ci = binomtest(int((js > jd).sum()), int(js.size)).proportion_ci(confidence, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
 def from_j_star_data(data: dict[str, Any], where: str = "j_star.json") -> dict[str, Any]:
     missing = [k for k in ("j_star", "j_default", "j_random") if k not in data]
     if missing:
@@ -52,16 +69,29 @@ def from_j_star_data(data: dict[str, Any], where: str = "j_star.json") -> dict[s
     return value_of_information(data["j_star"], data["j_default"], data["j_random"])
 
 
-def artifact_value(folder: str | Path, write: bool = False) -> tuple[dict[str, Any], bool]:
-    """``(value_of_information, recomputed)`` of a policy folder: the stored summary when present,
-    else recomputed from its tables (and written into ``j_star.json`` when ``write``)."""
+def _read_j_star(folder: str | Path) -> tuple[Path, dict[str, Any]]:
     f = Path(folder) / "j_star.json"
     if not f.is_file():
         raise ForgetfulError(f"{folder} has no j_star.json (not a policy folder, or J* was never computed)")
     try:
-        data = json.loads(f.read_text())
+        return f, json.loads(f.read_text())
     except json.JSONDecodeError as e:
         raise ForgetfulError(f"{f} is not valid JSON: {e}") from None
+
+
+def artifact_share_interval(folder: str | Path, confidence: float = 0.95) -> tuple[float, float]:
+    """:func:`share_interval` of a policy folder, from its stored tables (never stored itself)."""
+    f, data = _read_j_star(folder)
+    missing = [k for k in ("j_star", "j_default") if k not in data]
+    if missing:
+        raise ForgetfulError(f"{f} lacks {', '.join(missing)} (train-policy writes them unless --no-baselines)")
+    return share_interval(data["j_star"], data["j_default"], confidence)
+
+
+def artifact_value(folder: str | Path, write: bool = False) -> tuple[dict[str, Any], bool]:
+    """``(value_of_information, recomputed)`` of a policy folder: the stored summary when present,
+    else recomputed from its tables (and written into ``j_star.json`` when ``write``)."""
+    f, data = _read_j_star(folder)
     stored = data.get("summary", {}).get("value_of_information")
     if stored is not None:
         return stored, False

@@ -43,6 +43,12 @@ def test_bench_all_quick_reports_positive_figures(tmp_path) -> None:
     assert pen["paired_reps"] == 1 and len(pen["ratio_1_actor_vs_ceiling_reps"]) == 1
     assert pen["ratio_1_actor_vs_ceiling"] == pen["ratio_1_actor_vs_ceiling_reps"][0] > 0
     assert pen["scaling_2_vs_1"] > 0 and len(pen["scaling_2_vs_1_reps"]) == 1
+    # beside it, the machine's own 2-process scaling of raw stepping in the same repetition
+    assert len(pen["raw_scaling_2_vs_1_reps"]) == 1 and pen["raw_scaling_2_vs_1"] > 0
+    assert pen["raw_scaling_2_vs_1"] == pytest.approx(pen["raw_steps_per_second_2"] / pen["raw_steps_per_second_1"])
+    assert pen["scaling_2_vs_1_vs_raw_scaling"] == pytest.approx(pen["scaling_2_vs_1"] / pen["raw_scaling_2_vs_1"],
+                                                                 rel=1e-2)
+    assert res["rollout"]["raw_scaling_2_vs_1"] == pen["raw_scaling_2_vs_1"]
     # a ceiling is a ratio in (0, 1): raw_time / (raw_time + network_time)
     for k in ("ceiling_ratio_vs_raw", "matmul_ceiling_ratio_vs_raw"):
         assert 0 < res["rollout"][k] < 1, (k, res["rollout"][k])

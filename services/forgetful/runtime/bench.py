@@ -320,13 +320,12 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                 pol, client, store, ident, cfgs = _setup_run(env, feats, arch, pdir, server.url, f"bench-{env}",
                                                              num_envs)
                 res: dict = {"features": list(feats), "num_envs_per_actor": num_envs, "budget": budget}
-                # (a) raw random-action stepping, same layout: 2 processes in parallel (1 process:
-                # in the paired repetitions below)
+                # (a) raw random-action stepping, same layout: 1 process and 2 processes in
+                # parallel, both in the paired repetitions below
                 secs = 1.0 if quick else 3.0
                 if env == "pendulum":  # gymnasium's Pendulum copies stepped one by one, for comparison
                     res["raw_gymnasium_copies_steps_per_second_1"] = _raw_steps(env, num_envs, secs,
                                                                                 gymnasium_copies=True)
-                res["raw_steps_per_second_2"] = _raw_two_processes(env, num_envs, secs)
                 # the networks' matrix products alone (the arithmetic floor of acting; the networks
                 # as called, policy + estimator on the same batch: in the paired repetitions below)
                 layers = _linear_layers(pol, ident)
@@ -339,10 +338,12 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                 # (b) naive loop
                 res["naive_steps_per_second"] = _naive_steps(pol, ident, env, secs)
                 # The real rollout actors (an estimator version in the loop), 1 then 2 of them,
-                # alternated with the ceiling's two parts (raw stepping, the networks alone) in
-                # ROLLOUT_REPS repetitions: each repetition gives its own 1-actor-vs-ceiling and
-                # 2-vs-1 ratios, from windows seconds apart, and the headline figures are their
-                # medians (on these shared cores one unpaired window can land in a burst of load).
+                # alternated with the ceiling's two parts (raw stepping, the networks alone) and
+                # with raw stepping in 2 processes in ROLLOUT_REPS repetitions: each repetition
+                # gives its own 1-actor-vs-ceiling and 2-vs-1 ratios, and the machine's own
+                # 2-process scaling of raw stepping, from windows seconds apart; the headline
+                # figures are their medians (on these shared cores one unpaired window can land in
+                # a burst of load).
                 Remote = ray.remote(num_cpus=1)(RolloutWorker)
                 train_ctx = pol.train_contexts().values
                 actors = [Remote.remote(c, server.url, train_ctx) for c in cfgs[:2]]
@@ -354,9 +355,11 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                     reps = ray.get([a.collect.remote(3 + k, s) for a, s in zip(actors[:k], split_budget(budget, k))])
                     return sum(r.steps for r in reps) / (time.perf_counter() - t0)
 
-                paired: dict[str, list[float]] = {k: [] for k in ("raw_1", "inference_1", "actors_1", "actors_2")}
+                paired: dict[str, list[float]] = {k: [] for k in ("raw_1", "raw_2", "inference_1", "actors_1",
+                                                                  "actors_2")}
                 for rep in range(1 if quick else ROLLOUT_REPS):
                     parts = [("raw_1", lambda: _raw_steps(env, num_envs, secs)),
+                             ("raw_2", lambda: _raw_two_processes(env, num_envs, secs)),
                              ("inference_1", lambda: _inference_steps(pol, ident, num_envs, budget)),
                              ("actors_1", lambda: rollout(1)), ("actors_2", lambda: rollout(2))]
                     for key, fn in (parts if rep % 2 == 0 else parts[::-1]):
@@ -368,7 +371,14 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                 res["paired_reps"] = len(r1)
                 res["ratio_1_actor_vs_ceiling_reps"] = (r1 / np.array(paired["raw_1"]) / ceiling).round(3).tolist()
                 res["scaling_2_vs_1_reps"] = (np.array(paired["actors_2"]) / r1).round(3).tolist()
+                # what two processes of plain stepping get over one on these cores, in the same
+                # repetitions: the reference for the actors' 2-vs-1 (shared vCPUs need not give 2x)
+                raw_scaling = np.array(paired["raw_2"]) / np.array(paired["raw_1"])
+                res["raw_scaling_2_vs_1_reps"] = raw_scaling.round(3).tolist()
+                res["raw_scaling_2_vs_1"] = float(np.median(raw_scaling))
+                res["scaling_2_vs_1_vs_raw_scaling"] = float(np.median(np.array(paired["actors_2"]) / r1 / raw_scaling))
                 res["raw_steps_per_second_1"] = float(np.median(paired["raw_1"]))
+                res["raw_steps_per_second_2"] = float(np.median(paired["raw_2"]))
                 res["inference_only_steps_per_second_1"] = float(np.median(paired["inference_1"]))
                 res["steps_per_second_1"] = float(np.median(r1))
                 res["steps_per_second_2"] = float(np.median(paired["actors_2"]))
@@ -409,7 +419,8 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                 ray.shutdown()
     p = out["per_env"].get("pendulum", {})
     for k in ("steps_per_second", "raw_steps_per_second", "naive_steps_per_second", "ratio_vs_raw",
-              "ratio_vs_naive", "best_actors", "scaling_2_vs_1", "inference_only_steps_per_second_1",
+              "ratio_vs_naive", "best_actors", "scaling_2_vs_1", "raw_scaling_2_vs_1",
+              "scaling_2_vs_1_vs_raw_scaling", "inference_only_steps_per_second_1",
               "raw_gymnasium_copies_steps_per_second_1", "ceiling_ratio_vs_raw", "matmul_ceiling_ratio_vs_raw",
               "matmul_only_steps_per_second_1", "ratio_1_actor_vs_ceiling"):
         if k in p:

@@ -2,6 +2,7 @@
 (docs/policies.md, "LunarLander: where the landers fail").
 
     .venv/bin/python scripts/lander_specialist_probe.py train STEPS OUT
+    .venv/bin/python scripts/lander_specialist_probe.py train-uniform STEPS OUT
     .venv/bin/python scripts/lander_specialist_probe.py compare ARTIFACT [ARTIFACT ...]
 
 ``train`` trains a *specialist*: `forgetful train-policy`'s PPO lander (the shipped lander's
@@ -10,6 +11,13 @@ GRAVITY_X in [3, 5] and GRAVITY_Y in [-15, -5] instead of the universal policy's
 It scores J* on evaluation set 100 only, the first set of every artifact, with the same contexts
 and initial states. Run it again with a larger STEPS on a copy of OUT to continue from OUT's
 checkpoint.
+
+``train-uniform`` trains a universal lander the same way, except that its training and
+validation contexts are drawn as the evaluation contexts are (uniform over the whole evaluation
+range, `forgetful.envs.sample_eval`, from seed 0 and the validation seed instead of the
+evaluation seeds 100-104) rather than from the authors' normal around the default, which holds
+the hard sideways gravities less often; it scores J* on all five evaluation sets with the
+default-context and random baselines, as `forgetful train-policy` does.
 
 ``compare`` prints, for each artifact, J* on the contexts of set 100 with GRAVITY_X in [3, 5].
 """
@@ -45,6 +53,22 @@ def train(steps: int, out: Path) -> None:
         command=f"scripts/lander_specialist_probe.py train {steps} {out} (GRAVITY_X in [3, 5])"))
 
 
+def train_uniform(steps: int, out: Path) -> None:
+    import forgetful.policy.train as T
+    from forgetful.envs import ContextSet, sample_eval
+
+    def like_eval(env, feats, n, seed):  # stands in for sample_train: training and validation contexts
+        c = sample_eval(env, feats, n, seed)
+        return ContextSet(env, tuple(c.features), c.values, int(seed), "train")
+
+    T.sample_train = like_eval
+    resume = out / "checkpoint" if (out / "checkpoint").exists() else None
+    T.train_policy(T.PolicyConfig(
+        env="lunarlander", features="GRAVITY_X,GRAVITY_Y", out=out, algo="ppo", steps=steps, seed=0,
+        val_contexts=16, checkpoint_every=250_000, progress=False, overwrite=resume is not None, resume=resume,
+        command=f"scripts/lander_specialist_probe.py train-uniform {steps} {out} (contexts drawn as the evaluation's)"))
+
+
 def compare(folders: list[str]) -> None:
     for f in folders:
         d = json.loads(Path(f, "j_star.json").read_text())
@@ -59,6 +83,8 @@ def compare(folders: list[str]) -> None:
 if __name__ == "__main__":
     if len(sys.argv) >= 4 and sys.argv[1] == "train":
         train(int(sys.argv[2]), Path(sys.argv[3]))
+    elif len(sys.argv) >= 4 and sys.argv[1] == "train-uniform":
+        train_uniform(int(sys.argv[2]), Path(sys.argv[3]))
     elif len(sys.argv) >= 3 and sys.argv[1] == "compare":
         compare(sys.argv[2:])
     else:

@@ -9,7 +9,9 @@ Every figure is a ratio against a baseline measured in the same call:
   Beside them, the ceilings those ratios can reach: the networks alone on the same batch (and their
   matrix products alone, the arithmetic floor of acting), and for MuJoCo the physics alone
   (``mj_step`` without gymnasium); an actor must at least step the env *and* run its networks, so
-  its ratio against raw stepping is at most raw_time / (raw_time + network_time).
+  its ratio against raw stepping is at most raw_time / (raw_time + network_time). The 2-actor
+  figure comes with the cores' own 2-process scaling of raw stepping, timed in the same
+  repetitions (shared vCPUs need not give a second process a whole core).
 * learner: each estimator's training samples/s (``estimator.fused``) against the eager PyTorch
   loop on the same model, minibatches and Adam, and against the arithmetic ceiling (3x the forward's
   multiply-accumulates at the rate this core reaches on the same matrix products); beside it,

@@ -3,6 +3,10 @@ and a random policy on its evaluation sets."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -11,6 +15,7 @@ from forgetful.policy import SHIPPED, UniversalPolicy, shipped_policy_dir
 from forgetful.policy.shipped import shipped_policies
 
 SHIPPED_NOW = shipped_policies()
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_every_listed_policy_is_shipped():
@@ -194,6 +199,51 @@ def test_policy_check_recomputes_when_missing_and_fails_in_one_line(tmp_path):
     assert r.stderr.strip().splitlines() == [
         f"{tmp_path / 'a'} fails the acceptance: share_j_star_beats_default {share} < --min-share-beats-default 0.7"]
     assert f"share_j_star_beats_default: {share}" in r.stdout
+
+
+def _fresh_sets_script():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("voi_fresh_sets", ROOT / "scripts" / "voi_fresh_sets.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_voi_fresh_sets_script_plays_as_train_policy_did() -> None:
+    """On the shipped Pendulum (g, l) policy's own first evaluation set, the script's play gives
+    the stored J* and default-context returns (so its fresh sets are measured the same way)."""
+    import json
+
+    from forgetful.policy import UniversalPolicy
+
+    folder = shipped_policy_dir("pendulum", ("g", "l"))
+    stored = json.loads((folder / "j_star.json").read_text())
+    pol = UniversalPolicy.load(folder)
+    js, jd = _fresh_sets_script().play(pol, pol.eval_sets()[:1], stored["episodes"])
+    assert np.ravel(js) == pytest.approx(stored["j_star"][0], rel=1e-9)
+    assert np.ravel(jd) == pytest.approx(stored["j_default"][0], rel=1e-9)
+
+
+def test_voi_fresh_sets_script_reports_fresh_and_pooled_shares() -> None:
+    import json
+
+    folder = shipped_policy_dir("pendulum", ("g", "l"))
+    run = subprocess.run([sys.executable, str(ROOT / "scripts" / "voi_fresh_sets.py"), str(folder), "--sets", "1",
+                          "--episodes", "1"], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    out = json.loads(run.stdout)
+    stored = json.loads((folder / "j_star.json").read_text())["summary"]["value_of_information"]
+    assert out["fresh_sets"] == [105] and out["stored_sets"] == [100, 101, 102, 103, 104]
+    assert out["stored"]["share"] == stored["share_j_star_beats_default"] and out["stored"]["contexts"] == 500
+    assert out["fresh"]["contexts"] == 100 and out["pooled"]["contexts"] == 600
+    assert out["pooled"]["share"] == pytest.approx((500 * out["stored"]["share"] + 100 * out["fresh"]["share"]) / 600)
+    for k in ("stored", "fresh", "pooled"):
+        lo, hi = out[k]["ci95"]
+        assert 0 <= lo <= out[k]["share"] <= hi <= 1
+    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "voi_fresh_sets.py"), str(folder), "--first-seed",
+                          "104"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and bad.stderr.strip().splitlines()[-1].startswith("--first-seed 104 overlaps")
 
 
 def test_voi_by_distance_script_agrees_with_the_stored_share() -> None:

@@ -61,12 +61,16 @@ def share_interval(j_star: Any, j_default: Any, confidence: float = 0.95) -> tup
     return float(ci.low), float(ci.high)
 
 
-def from_j_star_data(data: dict[str, Any], where: str = "j_star.json") -> dict[str, Any]:
-    missing = [k for k in ("j_star", "j_default", "j_random") if k not in data]
+def _tables(data: dict[str, Any], where: str, keys: tuple[str, ...]) -> list:
+    missing = [k for k in keys if k not in data]
     if missing:
         raise ForgetfulError(f"{where} lacks {', '.join(missing)} (train-policy writes them unless "
                              f"--no-baselines)")
-    return value_of_information(data["j_star"], data["j_default"], data["j_random"])
+    return [data[k] for k in keys]
+
+
+def from_j_star_data(data: dict[str, Any], where: str = "j_star.json") -> dict[str, Any]:
+    return value_of_information(*_tables(data, where, ("j_star", "j_default", "j_random")))
 
 
 def _read_j_star(folder: str | Path) -> tuple[Path, dict[str, Any]]:
@@ -82,10 +86,7 @@ def _read_j_star(folder: str | Path) -> tuple[Path, dict[str, Any]]:
 def artifact_share_interval(folder: str | Path, confidence: float = 0.95) -> tuple[float, float]:
     """:func:`share_interval` of a policy folder, from its stored tables (never stored itself)."""
     f, data = _read_j_star(folder)
-    missing = [k for k in ("j_star", "j_default") if k not in data]
-    if missing:
-        raise ForgetfulError(f"{f} lacks {', '.join(missing)} (train-policy writes them unless --no-baselines)")
-    return share_interval(data["j_star"], data["j_default"], confidence)
+    return share_interval(*_tables(data, str(f), ("j_star", "j_default")), confidence)
 
 
 def artifact_value(folder: str | Path, write: bool = False) -> tuple[dict[str, Any], bool]:

@@ -187,3 +187,21 @@ def test_brax_every_feature_reaches_the_physics(name: str) -> None:
     for a in acts[:6]:
         obs, *_ = venv.step(np.stack([a, a]))
     assert not np.allclose(obs[0], obs[1])
+
+
+def test_uniform_training_contexts_are_drawn_like_the_evaluation_sets() -> None:
+    # lunarlander: GRAVITY_X's default is 0, so the reference's normal and the evaluation's
+    # uniform differ most there; the uniform draw of a seed is exactly the evaluation sampler's
+    for name, spec in E.REGISTRY.items():
+        feats = spec.feature_names
+        u = E.sample_train(name, feats, 200, seed=7, sampling="uniform")
+        assert u.kind == "train" and u.seed == 7 and u.values.shape == (200, len(feats))
+        assert np.array_equal(u.values, E.sample_eval(name, feats, 200, seed=7).values)
+        assert not np.array_equal(u.values, E.sample_train(name, feats, 200, seed=7).values)
+        for j, f in enumerate(feats):
+            ft = spec.feature(f)
+            assert np.all(np.abs(u.values[:, j] - ft.default) <= 0.5 * ft.spread + 1e-12)
+    gx = E.sample_train("lunarlander", "GRAVITY_X", 2000, seed=0, sampling="uniform").values[:, 0]
+    assert 0.35 < np.mean(np.abs(gx) >= 3) < 0.45  # 40% of a uniform [-5, 5]; the normal gives about 23%
+    with pytest.raises(E.ContextError, match="unknown context sampling 'evaluation'; valid: authors, uniform"):
+        E.sample_train("pendulum", "g", sampling="evaluation")

@@ -329,3 +329,56 @@ def test_normalize_bad_values_are_refused(tmp_path):
         "error: normalize key 'clip' is not a VecNormalize setting (known: norm_obs, norm_reward, clip_obs, "
         "clip_reward, epsilon, gamma)"]
     assert not (tmp_path / "y").exists()
+
+
+def test_context_sampling_uniform_trains_and_validates_on_uniform_contexts(tmp_path, monkeypatch):
+    from forgetful.envs import load_contexts, sample_train
+    from forgetful.policy import algos
+    from forgetful.policy import train as T
+
+    drawn = []
+
+    def recording(env, feats, n, seed, sampling="authors"):
+        drawn.append((n, seed, sampling))
+        return sample_train(env, feats, n, seed, sampling)
+    monkeypatch.setattr(T, "sample_train", recording)
+
+    cfg = dict(steps=128, seed=3, n_train_contexts=6, val_contexts=2, val_every=64, eval_episodes=1, n_eval_sets=1,
+               eval_set_size=2, eval_max_steps=20, baselines=False, progress=False,
+               overrides={"n_envs": 2, "n_steps": 32, "batch_size": 32, "learning_rate": "lin_1e-3"})
+    out = train_policy(PolicyConfig("lunarlander", "GRAVITY_X", tmp_path / "u", algo="ppo", context_sampling="uniform",
+                                    **cfg))
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["context_sampling"] == "uniform" and m["hyperparameters"]["learning_rate"] == "lin_1e-3"
+    assert drawn == [(6, 3, "uniform"), (2, 3 + T.VALIDATION_SEED_OFFSET, "uniform")]  # training, validation
+    tr = load_contexts(out / "train_contexts.json")
+    assert np.array_equal(tr.values, sample_train("lunarlander", "GRAVITY_X", 6, 3, "uniform").values)
+    assert not np.array_equal(tr.values, sample_train("lunarlander", "GRAVITY_X", 6, 3).values)
+    # the schedule is used: the same run at a constant rate ends with other weights
+    const = train_policy(PolicyConfig("lunarlander", "GRAVITY_X", tmp_path / "c", algo="ppo",
+                                      context_sampling="uniform",
+                                      **{**cfg, "overrides": {**cfg["overrides"], "learning_rate": 1e-3}}))
+    from safetensors.numpy import load_file
+
+    a, b = load_file(str(out / "policy.safetensors")), load_file(str(const / "policy.safetensors"))
+    assert any(not np.array_equal(a[k], b[k]) for k in a)
+    sched = algos.schedules({"learning_rate": "lin_3e-4", "clip_range": 0.2})
+    assert sched["clip_range"] == 0.2 and sched["learning_rate"](1.0) == pytest.approx(3e-4)
+    assert sched["learning_rate"](0.25) == pytest.approx(7.5e-5)
+
+
+def test_bad_context_sampling_and_schedules_are_refused(tmp_path):
+    with pytest.raises(ForgetfulError, match="--context-sampling 'normal' is not one of authors, uniform"):
+        train_policy(PolicyConfig(*ACROBOT, tmp_path / "x", steps=10, context_sampling="normal"))
+    for value, msg in (("lin_fast", "learning_rate='lin_fast': a schedule is written lin_<start>"),
+                       ("exp_1e-3", "learning_rate='exp_1e-3': a schedule is written lin_<start>"),
+                       ("lin_0", "learning_rate='lin_0': the schedule's start must be positive")):
+        with pytest.raises(ForgetfulError, match=msg.replace("(", r"\(").replace("[", r"\[")):
+            train_policy(PolicyConfig(*ACROBOT, tmp_path / "x", steps=10, overrides={"learning_rate": value}))
+    assert not (tmp_path / "x").exists()
+    r = subprocess.run([FORGETFUL, "train-policy", "--env", "acrobot", "--features", "LINK_MASS_1", "--out",
+                        str(tmp_path / "y"), "--context-sampling", "wide"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        "error: --context-sampling 'wide' is not one of authors, uniform"]
+    assert not (tmp_path / "y").exists()

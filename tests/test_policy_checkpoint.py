@@ -77,7 +77,12 @@ def _stop_after_first_checkpoint(monkeypatch):
     ("mountaincar", ("gravity", "force"), "dqn",
      {"learning_starts": 50, "train_freq": 4, "gradient_steps": 2, "target_update_interval": 40,
       "batch_size": 16, "policy_kwargs": SMALL_NET, "normalize": {"norm_reward": True, "clip_obs": 5.0}}, 300, 100),
-], ids=["ppo-acrobot", "dqn-mountaincar", "sac-pendulum", "ppo-acrobot-normalize", "dqn-mountaincar-normalize"])
+    # linear schedules (rl-zoo's lin_<start>): a function of the whole run's progress, resumed parts included
+    ("acrobot", ("LINK_MASS_1", "LINK_LENGTH_1"), "ppo",
+     {"n_envs": 2, "n_steps": 32, "batch_size": 32, "policy_kwargs": SMALL_NET, "learning_rate": "lin_1e-3",
+      "clip_range": "lin_0.2"}, 256, 64),
+], ids=["ppo-acrobot", "dqn-mountaincar", "sac-pendulum", "ppo-acrobot-normalize", "dqn-mountaincar-normalize",
+        "ppo-acrobot-schedules"])
 def test_stopped_and_resumed_equals_uninterrupted(tmp_path, monkeypatch, env, feats, algo, hp, steps, every):
     common = dict(algo=algo, steps=steps, seed=5, overrides=hp, val_every=every, checkpoint_every=every,
                   **TINY_EVAL)

@@ -8,6 +8,10 @@ Features whose default is 0 (LunarLander ``GRAVITY_X``) would never vary under a
 so for them ``s`` is the feature's stated reference magnitude (10 for ``GRAVITY_X``, the magnitude
 of gravity): training draws ``Normal(0, 2.5)`` (no sign folding, as the sign is the point) and
 evaluation draws ``Uniform(-5, 5)``. Every draw is clipped to the feature's bounds.
+
+A policy may instead be trained on contexts drawn like the evaluation's (``sampling="uniform"`` of
+:func:`sample_train`: uniform over the evaluation range, from the training seeds, never the
+evaluation seeds), which holds the edges of that range as often as the evaluation does.
 """
 
 from __future__ import annotations
@@ -22,6 +26,9 @@ import numpy as np
 from .registry import ContextError, EnvSpec, get_spec
 
 TRAIN_CONTEXTS = 300
+#: how training (and validation) contexts may be drawn: the reference's normal around the default,
+#: or uniform over the evaluation range
+TRAIN_SAMPLING = ("authors", "uniform")
 EVAL_SETS = 5
 EVAL_SET_SIZE = 100
 EVAL_SEEDS = tuple(range(100, 105))
@@ -71,12 +78,18 @@ def _clip(spec: EnvSpec, features: Sequence[str], vals: np.ndarray) -> np.ndarra
     return np.clip(vals, lo, hi)
 
 
-def sample_train(env: str, features: Sequence[str] | str, n: int = TRAIN_CONTEXTS, seed: int = 0) -> ContextSet:
-    """``n`` training contexts, reproducible from ``seed``."""
+def sample_train(env: str, features: Sequence[str] | str, n: int = TRAIN_CONTEXTS, seed: int = 0,
+                 sampling: str = "authors") -> ContextSet:
+    """``n`` training contexts, reproducible from ``seed``: the reference's normal around the
+    default (``sampling="authors"``) or uniform over the evaluation range (``"uniform"``)."""
+    if sampling not in TRAIN_SAMPLING:
+        raise ContextError(f"unknown context sampling {sampling!r}; valid: {', '.join(TRAIN_SAMPLING)}")
     spec = get_spec(env)
     feats = spec.resolve_features(features)
     if n <= 0:
         raise ContextError(f"number of training contexts must be positive, got {n}")
+    if sampling == "uniform":
+        return ContextSet(spec.name, feats, _uniform(spec, feats, n, seed), seed, "train")
     rng = np.random.default_rng(seed)
     cols = []
     for f in feats:
@@ -89,19 +102,23 @@ def sample_train(env: str, features: Sequence[str] | str, n: int = TRAIN_CONTEXT
     return ContextSet(spec.name, feats, vals, seed, "train")
 
 
+def _uniform(spec: EnvSpec, feats: Sequence[str], n: int, seed: int) -> np.ndarray:
+    """``n`` draws uniform over ``[d - 0.5 s, d + 0.5 s]`` per feature, clipped to its bounds."""
+    rng = np.random.default_rng(seed)
+    cols = []
+    for f in feats:
+        ft = spec.feature(f)
+        cols.append(rng.uniform(ft.default - 0.5 * ft.spread, ft.default + 0.5 * ft.spread, size=n))
+    return _clip(spec, feats, np.stack(cols, axis=1))
+
+
 def sample_eval(env: str, features: Sequence[str] | str, n: int = EVAL_SET_SIZE, seed: int = 100) -> ContextSet:
     """One evaluation set of ``n`` contexts, uniform over 0.5x..1.5x of the default."""
     spec = get_spec(env)
     feats = spec.resolve_features(features)
     if n <= 0:
         raise ContextError(f"evaluation set size must be positive, got {n}")
-    rng = np.random.default_rng(seed)
-    cols = []
-    for f in feats:
-        ft = spec.feature(f)
-        cols.append(rng.uniform(ft.default - 0.5 * ft.spread, ft.default + 0.5 * ft.spread, size=n))
-    vals = _clip(spec, feats, np.stack(cols, axis=1))
-    return ContextSet(spec.name, feats, vals, seed, "eval")
+    return ContextSet(spec.name, feats, _uniform(spec, feats, n, seed), seed, "eval")
 
 
 def sample_eval_sets(env: str, features: Sequence[str] | str, n_sets: int = EVAL_SETS,

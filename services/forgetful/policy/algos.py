@@ -101,6 +101,34 @@ def hyperparameters(env: str, algo: str) -> dict[str, Any]:
     return copy.deepcopy(_HP.get((env, algo), _GENERIC[algo]))
 
 
+#: hyperparameters that may be a linear schedule, written as rl-zoo writes it: ``"lin_3e-4"`` starts
+#: at 3e-4 and falls linearly to 0 at the last requested step (over the whole run, resumed parts
+#: included, for as long as the requested steps stay the same)
+SCHEDULED = ("learning_rate", "clip_range")
+
+
+def schedules(hp: dict[str, Any]) -> dict[str, Any]:
+    """``hp`` with every ``"lin_<start>"`` value of :data:`SCHEDULED` made an SB3 schedule (a
+    function of the remaining progress); a malformed one is an error naming it."""
+    from stable_baselines3.common.utils import LinearSchedule
+
+    out = dict(hp)
+    for k in SCHEDULED:
+        v = out.get(k)
+        if not isinstance(v, str):
+            continue
+        try:
+            if not v.startswith("lin_"):
+                raise ValueError
+            start = float(v[len("lin_"):])
+        except ValueError:
+            raise ForgetfulError(f"hyperparameter {k}={v!r}: a schedule is written lin_<start>, e.g. lin_3e-4") from None
+        if not start > 0:
+            raise ForgetfulError(f"hyperparameter {k}={v!r}: the schedule's start must be positive")
+        out[k] = LinearSchedule(start, 0.0, 1.0)
+    return out
+
+
 def check_action_space(algo: str, space: gym.Space, env: str) -> None:
     discrete = isinstance(space, gym.spaces.Discrete)
     if algo == "dqn" and not discrete:

@@ -13,7 +13,8 @@ import typer
 
 # CLI parameter -> PolicyConfig field, for the flags a resumed run compares with its checkpoint.
 _FIELD = {"env": "env", "features": "features", "out": "out", "algo": "algo", "steps": "steps", "seed": "seed",
-          "train_contexts": "n_train_contexts", "eval_episodes": "eval_episodes", "eval_sets": "n_eval_sets",
+          "train_contexts": "n_train_contexts",
+          "context_sampling": "context_sampling", "eval_episodes": "eval_episodes", "eval_sets": "n_eval_sets",
           "eval_set_size": "eval_set_size", "eval_max_steps": "eval_max_steps", "val_every": "val_every",
           "val_contexts": "val_contexts", "hp": "overrides", "baselines": "baselines", "threads": "threads",
           "progress": "progress", "overwrite": "overwrite", "checkpoint_every": "checkpoint_every"}
@@ -31,6 +32,10 @@ def train_policy_cmd(
     steps: Optional[int] = typer.Option(None, "--steps", help="Environment steps (default: rl-zoo x (2F+1))."),
     seed: int = typer.Option(0, "--seed", help="Seed of contexts, networks and envs."),
     train_contexts: int = typer.Option(300, "--train-contexts", help="Number of training contexts."),
+    context_sampling: str = typer.Option(
+        "authors", "--context-sampling", help="How training and validation contexts are drawn: authors (the "
+                                             "reference's normal around the default) or uniform (over the "
+                                             "evaluation range)."),
     eval_episodes: int = typer.Option(10, "--eval-episodes", help="Episodes per evaluation context for J*."),
     eval_sets: int = typer.Option(5, "--eval-sets", help="Evaluation sets (seeds 100, 101, ...)."),
     eval_set_size: int = typer.Option(100, "--eval-set-size", help="Contexts per evaluation set."),
@@ -67,7 +72,8 @@ def train_policy_cmd(
         if not isinstance(overrides, dict):
             raise ForgetfulError(f"--hp must be a JSON object, got {hp!r}")
     values = dict(env=env, features=features, out=out, algo=algo, steps=steps, seed=seed,
-                  train_contexts=train_contexts, eval_episodes=eval_episodes, eval_sets=eval_sets,
+                  train_contexts=train_contexts, context_sampling=context_sampling, eval_episodes=eval_episodes,
+                  eval_sets=eval_sets,
                   eval_set_size=eval_set_size, eval_max_steps=eval_max_steps, val_every=val_every,
                   val_contexts=val_contexts, hp=overrides, baselines=baselines, threads=threads,
                   progress=progress, overwrite=overwrite, checkpoint_every=checkpoint_every)

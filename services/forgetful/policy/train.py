@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..envs import (ContextSet, get_spec, make, sample_eval_sets, sample_train, save_contexts)
+from ..envs import (TRAIN_SAMPLING, ContextSet, get_spec, make, sample_eval_sets, sample_train, save_contexts)
 from ..errors import ForgetfulError
 from . import algos
 from .checkpoint import CheckpointError, read_checkpoint_meta
@@ -46,6 +46,9 @@ class PolicyConfig:
         steps: environment steps; ``None`` is the rl-zoo budget times ``2F + 1`` (the paper's).
         seed: seeds the training contexts, the networks, the env copies and the context draws.
         n_train_contexts: how many training contexts are sampled (300 as in the reference).
+        context_sampling: how the training and validation contexts are drawn: ``"authors"`` (the
+            reference's normal around the default) or ``"uniform"`` (uniform over the evaluation
+            range, from the training seeds); see :func:`forgetful.envs.sample_train`.
         val_every: steps between validation evaluations (best weights kept); ``None`` means about 20
             per run. (Called ``checkpoint_every`` before resumable checkpoints existed.)
         val_contexts: validation contexts per evaluation.
@@ -76,6 +79,7 @@ class PolicyConfig:
     steps: int | None = None
     seed: int = 0
     n_train_contexts: int = 300
+    context_sampling: str = "authors"
     val_every: int | None = None
     val_contexts: int = 8
     val_episodes: int = 1
@@ -114,6 +118,8 @@ def _resolve(cfg: PolicyConfig) -> tuple[str, tuple[str, ...], str, int]:
         raise ForgetfulError(f"--steps must be positive, got {steps}")
     if cfg.seed < 0:
         raise ForgetfulError(f"--seed must be non-negative, got {cfg.seed}")
+    if cfg.context_sampling not in TRAIN_SAMPLING:
+        raise ForgetfulError(f"--context-sampling {cfg.context_sampling!r} is not one of {', '.join(TRAIN_SAMPLING)}")
     for name, v in (("--checkpoint-every", cfg.checkpoint_every), ("--val-every", cfg.val_every)):
         if v is not None and v <= 0:
             raise ForgetfulError(f"{name} must be a positive number of steps, got {v}")
@@ -146,11 +152,13 @@ def _check_resume(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str
     if meta["algorithm"] != algo:
         raise CheckpointError(f"--resume {cfg.resume} is a checkpoint of algorithm {meta['algorithm']!r}, not {algo!r}")
     mine = config_dict(cfg)
+    # a setting added after a checkpoint was written has its default there
+    defaults = {f.name: f.default for f in fields(PolicyConfig) if f.default is not MISSING}
     for k, v in mine.items():
         if k in RESUME_MAY_CHANGE or k in ("env", "features", "algo"):
             continue
-        if json.loads(json.dumps(v)) != ck.get(k):
-            raise CheckpointError(f"--resume {cfg.resume}: {k} is {ck.get(k)!r} in the checkpoint, got {v!r} "
+        if json.loads(json.dumps(v)) != ck.get(k, defaults.get(k)):
+            raise CheckpointError(f"--resume {cfg.resume}: {k} is {ck.get(k, defaults.get(k))!r} in the checkpoint, got {v!r} "
                                   f"(only {', '.join(RESUME_MAY_CHANGE[:5])} and checkpoint_every may change)")
     if steps < meta["num_timesteps"]:
         raise CheckpointError(f"--steps {steps} is below the {meta['num_timesteps']} steps the checkpoint "
@@ -177,7 +185,7 @@ def train_policy(cfg: PolicyConfig) -> Path:
     if resume is None and algo in algos.SB3_ALGOS:
         _sb3_hparams(env, algo, steps, dict(cfg.overrides))  # bad overrides are refused before --out is made
     out = _prepare_out(cfg)
-    train_set = sample_train(env, feats, cfg.n_train_contexts, cfg.seed)
+    train_set = sample_train(env, feats, cfg.n_train_contexts, cfg.seed, cfg.context_sampling)
     if algo in algos.BRAX_ALGOS:
         from .brax_train import train_brax
 
@@ -240,6 +248,7 @@ def _sb3_hparams(env: str, algo: str, steps: int, overrides: dict[str, Any]) -> 
             raise ForgetfulError(f"hyperparameter override {k!r} is not a setting of {algo} "
                                  f"(known: {', '.join(sorted(set(hp) | set(_SB3_ACCEPTED.get(algo, ()))))})")
         hp[k] = v
+    algos.schedules(hp)  # a malformed schedule is refused here, before anything is written
     if "normalize" in hp:  # recorded as used: every VecNormalize setting (0.99: SB3's default gamma)
         hp["normalize"] = resolve_normalize(hp["normalize"], hp.get("gamma", 0.99))
     # A replay buffer or warm-up longer than the run is never used: cap both (recorded as used).
@@ -344,7 +353,7 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
     venv.seed(cfg.seed)
     if normalize:
         venv = VecNormalize(venv, **normalize)
-    kwargs: dict[str, Any] = dict(hp)
+    kwargs: dict[str, Any] = algos.schedules(hp)
     if sigma is not None:
         a_dim = int(np.prod(action_space.shape))
         kwargs["action_noise"] = NormalActionNoise(np.zeros(a_dim), float(sigma) * np.ones(a_dim))
@@ -369,7 +378,7 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
     if obs_norm is not None:
         manifest["observation"]["normalisation"] = obs_norm.manifest()
         manifest["weights"] += "; the observation statistics of the best-weights step (obs_norm/...)"
-    val = sample_train(env, feats, cfg.val_contexts, cfg.seed + VALIDATION_SEED_OFFSET)
+    val = sample_train(env, feats, cfg.val_contexts, cfg.seed + VALIDATION_SEED_OFFSET, cfg.context_sampling)
     validator = _Validator(env, feats, algo, val, cfg.val_episodes, manifest, model.get_vec_normalize_env())
     every = int(resume["val_every_used"]) if resume else int(cfg.val_every or max(steps // 20, 1))
     ck_dir = Path(cfg.resume) if cfg.resume is not None else out / CHECKPOINT_DIR

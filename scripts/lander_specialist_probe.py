@@ -13,11 +13,13 @@ and initial states. Run it again with a larger STEPS on a copy of OUT to continu
 checkpoint.
 
 ``train-uniform`` trains a universal lander the same way, except that its training and
-validation contexts are drawn as the evaluation contexts are (uniform over the whole evaluation
-range, `forgetful.envs.sample_eval`, from seed 0 and the validation seed instead of the
-evaluation seeds 100-104) rather than from the authors' normal around the default, which holds
-the hard sideways gravities less often; it scores J* on all five evaluation sets with the
-default-context and random baselines, as `forgetful train-policy` does.
+validation contexts are drawn as the evaluation contexts are (``--context-sampling uniform`` of
+`forgetful train-policy`: uniform over the whole evaluation range, from seed 0 and the validation
+seed instead of the evaluation seeds 100-104) rather than from the authors' normal around the
+default, which holds the hard sideways gravities less often; it scores J* on all five evaluation
+sets with the default-context and random baselines, as `forgetful train-policy` does. (The
+artifact in policy-attempts/ was trained before that option existed, with the same draws put in
+place of ``sample_train``; its manifest therefore has no ``context_sampling`` key.)
 
 ``compare`` prints, for each artifact, J* on the contexts of set 100 with GRAVITY_X in [3, 5].
 """
@@ -39,7 +41,7 @@ def train(steps: int, out: Path) -> None:
     import forgetful.policy.train as T
     from forgetful.envs import ContextSet
 
-    def hard(env, feats, n, seed):  # stands in for sample_train: training and validation contexts
+    def hard(env, feats, n, seed, sampling="authors"):  # stands in for sample_train: training, validation
         rng = np.random.default_rng(seed)
         vals = np.column_stack([rng.uniform(*BAND, n), rng.uniform(-15.0, -5.0, n)])
         return ContextSet(env, tuple(feats), vals, int(seed), "train")
@@ -55,17 +57,12 @@ def train(steps: int, out: Path) -> None:
 
 def train_uniform(steps: int, out: Path) -> None:
     import forgetful.policy.train as T
-    from forgetful.envs import ContextSet, sample_eval
 
-    def like_eval(env, feats, n, seed):  # stands in for sample_train: training and validation contexts
-        c = sample_eval(env, feats, n, seed)
-        return ContextSet(env, tuple(c.features), c.values, int(seed), "train")
-
-    T.sample_train = like_eval
     resume = out / "checkpoint" if (out / "checkpoint").exists() else None
     T.train_policy(T.PolicyConfig(
         env="lunarlander", features="GRAVITY_X,GRAVITY_Y", out=out, algo="ppo", steps=steps, seed=0,
-        val_contexts=16, checkpoint_every=250_000, progress=False, overwrite=resume is not None, resume=resume,
+        context_sampling="uniform", val_contexts=16, checkpoint_every=250_000, progress=False,
+        overwrite=resume is not None, resume=resume,
         command=f"scripts/lander_specialist_probe.py train-uniform {steps} {out} (contexts drawn as the evaluation's)"))
 
 

@@ -203,9 +203,10 @@ class RolloutWorker:
         ids: list[str] = []
         new = steps_total = 0
         obs = np.zeros((n, obs_dim), np.float32)
+        tc: int | None = None  # the common step of all copies, when every copy is active at it
 
         def start(mask: np.ndarray) -> None:
-            nonlocal unreserved, next_episode, obs
+            nonlocal unreserved, next_episode, obs, tc
             idx = []
             for i in np.flatnonzero(mask):
                 if unreserved <= 0:
@@ -231,6 +232,9 @@ class RolloutWorker:
             obs_buf[m, 0] = obs[m]
             if provider is not None:
                 provider.reset(m, obs)
+            # every copy active at the same step (Pendulum's copies always are): the loop below
+            # writes its buffers through slices at that step instead of gathering rows
+            tc = int(t[0]) if active.all() and bool((t == t[0]).all()) else None
 
         def finish(i: int, terminated: bool) -> None:
             nonlocal unreserved, new
@@ -268,13 +272,22 @@ class RolloutWorker:
                 act_a, feed_a = actions[a], feed[a]
             if provider is not None:
                 provider.observe(actions)
-            ti = t[a]
-            act_buf[a, ti] = act_a
-            est_buf[a, ti] = feed_a
-            nobs, rew, term, trunc = self._step(a, actions, obs)
-            rew_buf[a, ti] = np.asarray(rew, np.float32)[a]
-            t[a] += 1
-            obs_buf[a, t[a]] = nobs[a]
+            if tc is not None:  # the same writes as below, as slices
+                act_buf[:, tc] = act_a
+                est_buf[:, tc] = feed_a
+                nobs, rew, term, trunc = self._step(a, actions, obs)
+                rew_buf[:, tc] = rew
+                t += 1
+                tc += 1
+                obs_buf[:, tc] = nobs
+            else:
+                ti = t[a]
+                act_buf[a, ti] = act_a
+                est_buf[a, ti] = feed_a
+                nobs, rew, term, trunc = self._step(a, actions, obs)
+                rew_buf[a, ti] = np.asarray(rew, np.float32)[a]
+                t[a] += 1
+                obs_buf[a, t[a]] = nobs[a]
             steps_total += len(a)
             obs = nobs
             term = np.asarray(term, bool)

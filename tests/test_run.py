@@ -190,3 +190,40 @@ def test_rollout_worker_in_one_process_budget_and_no_terminal_leak(tmp_path) -> 
     finally:
         client.close()
         emb.stop()
+
+
+@pytest.mark.parametrize("env,feats,num_envs,budget", [
+    ("pendulum", ("g",), 4, 1000),  # 4 copies in step (slices), then one copy alone (gathers)
+    ("mountaincar", ("gravity", "force"), 3, 600),  # copies at different steps: terminations
+])
+def test_collected_trajectories_replay_step_for_step_in_the_env(env, feats, num_envs, budget) -> None:
+    """Every stored step is the env's own: from the trajectory's seed and context, gymnasium's env
+    stepped with the recorded actions gives the recorded observations, rewards and ending."""
+    from forgetful.envs import get_spec, make
+    from forgetful.policy import UniversalPolicy, shipped_policy_dir
+    from forgetful.rollout.worker import RolloutWorker, WorkerConfig
+
+    pdir = shipped_policy_dir(env, ",".join(feats))
+    pol = UniversalPolicy.load(pdir)
+    w = RolloutWorker(WorkerConfig(run_id="replay", actor=0, env=env, features=feats, policy_dir=str(pdir),
+                                   estimator="mlp-narrow", num_envs=num_envs, seed=3), None, pol.train_contexts().values)
+    rep = w.collect(1, budget, store=False)
+    w.close()
+    assert rep.steps == budget and sum(t.steps for t in rep.kept) == budget
+    norms = np.array([get_spec(env).feature(f).norm for f in feats])
+    ended = set()
+    for t in rep.kept:
+        e = make(env, dict(zip(feats, t.context)))
+        o, _ = e.reset(seed=t.seed)
+        assert np.array_equal(np.asarray(o, np.float32), t.observations[0])
+        for k in range(t.steps):
+            o, r, term, trunc, _ = e.step(t.actions[k])
+            assert np.array_equal(np.asarray(o, np.float32), t.observations[k + 1]), (t.episode, k)
+            assert abs(float(r) - float(t.rewards[k])) <= 1e-5 * max(1.0, abs(float(r)))
+            assert (term and k == t.steps - 1) or not term
+        assert t.terminated == bool(term)
+        ended.add("terminated" if t.terminated else "truncated")
+        assert np.allclose(t.context_estimates, (t.context / norms)[None, :].astype(np.float32))
+        e.close()
+    if env == "mountaincar":
+        assert "terminated" in ended  # the copies left their common step

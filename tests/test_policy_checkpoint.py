@@ -205,6 +205,8 @@ def test_bad_resume_and_checkpoint_input_is_one_line_exit_2(tmp_path, a_checkpoi
          "is a checkpoint with features 'g,l', not 'g'"),
         (["train-policy", "--resume", str(a_checkpoint), "--seed", "4"], "seed is 0 in the checkpoint, got 4"),
         (["train-policy", "--resume", str(a_checkpoint), "--steps", "50"], "--steps 50 is below the 120 steps"),
+        (["train-policy", "--resume", str(a_checkpoint), "--context-sampling", "uniform"],
+         "context_sampling is 'authors' in the checkpoint, got 'uniform'"),
         (["train-policy", "--env", "pendulum", "--features", "g", "--out", str(not_ck), "--checkpoint-every", "0"],
          "--checkpoint-every must be a positive number of steps, got 0"),
         (["train-policy", "--env", "pendulum", "--features", "g", "--out", str(not_ck), "--val-every", "-5"],
@@ -222,6 +224,22 @@ def test_bad_resume_and_checkpoint_input_is_one_line_exit_2(tmp_path, a_checkpoi
     (not_ck / ck.STATE_FILE).write_bytes(b"")
     with pytest.raises(ForgetfulError, match="format 'other/2'"):
         ck.read_checkpoint_meta(not_ck)
+
+
+def test_a_checkpoint_older_than_a_setting_resumes_with_its_default(tmp_path, a_checkpoint):
+    """A checkpoint written before --context-sampling existed has no such key: it resumes as the
+    default (authors) and refuses another value."""
+    import shutil
+
+    old = tmp_path / "old-checkpoint"
+    shutil.copytree(a_checkpoint, old)
+    meta = json.loads((old / ck.META_FILE).read_text())
+    del meta["config"]["context_sampling"]
+    (old / ck.META_FILE).write_text(json.dumps(meta))
+    with pytest.raises(ForgetfulError, match="context_sampling is 'authors' in the checkpoint, got 'uniform'"):
+        train_policy(config_from_checkpoint(old, out=tmp_path / "never", context_sampling="uniform"))
+    out = train_policy(config_from_checkpoint(old, out=tmp_path / "resumed"))
+    assert json.loads((out / "manifest.json").read_text())["context_sampling"] == "authors"
 
 
 def test_checkpoint_holds_nothing_pickled_and_the_whole_training_state(a_checkpoint):

@@ -91,7 +91,7 @@ def base_manifest(cfg: Any, env: str, feats: tuple[str, ...], algo: str, backend
                     "defaults": {f: spec.feature(f).default for f in feats},
                     "resampled": "uniformly from the training contexts at every episode reset"},
         "n_train_contexts": cfg.n_train_contexts,
-        "context_sampling": getattr(cfg, "context_sampling", "authors"),
+        "context_sampling": cfg.context_sampling,
         "versions": package_versions(), "machine": machine(),
         "command": cfg.command or ("python: forgetful.policy.train_policy(" + repr(config_dict(cfg)) + ")"),
     }

@@ -13,8 +13,8 @@ import typer
 
 # CLI parameter -> PolicyConfig field, for the flags a resumed run compares with its checkpoint.
 _FIELD = {"env": "env", "features": "features", "out": "out", "algo": "algo", "steps": "steps", "seed": "seed",
-          "train_contexts": "n_train_contexts",
-          "context_sampling": "context_sampling", "eval_episodes": "eval_episodes", "eval_sets": "n_eval_sets",
+          "train_contexts": "n_train_contexts", "context_sampling": "context_sampling",
+          "eval_episodes": "eval_episodes", "eval_sets": "n_eval_sets",
           "eval_set_size": "eval_set_size", "eval_max_steps": "eval_max_steps", "val_every": "val_every",
           "val_contexts": "val_contexts", "hp": "overrides", "baselines": "baselines", "threads": "threads",
           "progress": "progress", "overwrite": "overwrite", "checkpoint_every": "checkpoint_every"}
@@ -72,9 +72,8 @@ def train_policy_cmd(
         if not isinstance(overrides, dict):
             raise ForgetfulError(f"--hp must be a JSON object, got {hp!r}")
     values = dict(env=env, features=features, out=out, algo=algo, steps=steps, seed=seed,
-                  train_contexts=train_contexts, context_sampling=context_sampling, eval_episodes=eval_episodes,
-                  eval_sets=eval_sets,
-                  eval_set_size=eval_set_size, eval_max_steps=eval_max_steps, val_every=val_every,
+                  train_contexts=train_contexts, context_sampling=context_sampling,
+                  eval_episodes=eval_episodes, eval_sets=eval_sets, eval_set_size=eval_set_size, eval_max_steps=eval_max_steps, val_every=val_every,
                   val_contexts=val_contexts, hp=overrides, baselines=baselines, threads=threads,
                   progress=progress, overwrite=overwrite, checkpoint_every=checkpoint_every)
     command = shlex.join(["forgetful"] + sys.argv[1:])

@@ -157,8 +157,9 @@ def _check_resume(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str
     for k, v in mine.items():
         if k in RESUME_MAY_CHANGE or k in ("env", "features", "algo"):
             continue
-        if json.loads(json.dumps(v)) != ck.get(k, defaults.get(k)):
-            raise CheckpointError(f"--resume {cfg.resume}: {k} is {ck.get(k, defaults.get(k))!r} in the checkpoint, got {v!r} "
+        theirs = ck.get(k, defaults.get(k))
+        if json.loads(json.dumps(v)) != theirs:
+            raise CheckpointError(f"--resume {cfg.resume}: {k} is {theirs!r} in the checkpoint, got {v!r} "
                                   f"(only {', '.join(RESUME_MAY_CHANGE[:5])} and checkpoint_every may change)")
     if steps < meta["num_timesteps"]:
         raise CheckpointError(f"--steps {steps} is below the {meta['num_timesteps']} steps the checkpoint "

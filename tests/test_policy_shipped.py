@@ -221,8 +221,13 @@ def test_voi_fresh_sets_script_plays_as_train_policy_did() -> None:
     stored = json.loads((folder / "j_star.json").read_text())
     pol = UniversalPolicy.load(folder)
     js, jd = _fresh_sets_script().play(pol, pol.eval_sets()[:1], stored["episodes"])
-    assert np.ravel(js) == pytest.approx(stored["j_star"][0], rel=1e-9)
-    assert np.ravel(jd) == pytest.approx(stored["j_default"][0], rel=1e-9)
+    # 1e-9 on the CPU that stored the tables (an Intel Xeon). Another CPU rounds the network's
+    # float32 products differently in the last bit and the swing-up amplifies that on a few
+    # contexts: on an AMD EPYC (2026-12-17) the median context agreed to 1.7e-9 relative and the
+    # worst two of 100 to 3.7e-4. A wrong seed, context or episode count moves returns by percents.
+    for played, table in ((js, stored["j_star"][0]), (jd, stored["j_default"][0])):
+        rel = np.abs(np.ravel(played) - np.asarray(table)) / np.abs(np.asarray(table))
+        assert np.median(rel) < 1e-6 and rel.max() < 1e-3, (np.median(rel), rel.max())
 
 
 def test_voi_fresh_sets_script_reports_fresh_and_pooled_shares() -> None:

@@ -1,5 +1,6 @@
-"""`forgetful bench all --quick` runs and reports every figure, and scripts/profile_eval.py accounts
-for an evaluation's time (presence, sign and sums only, never a time)."""
+"""Every part of `forgetful bench --quick` runs and reports every figure (the learner in its own call,
+the other parts in one), and scripts/profile_eval.py accounts for an evaluation's time (presence,
+sign and sums only, never a time)."""
 
 from __future__ import annotations
 
@@ -12,20 +13,21 @@ import tempfile
 import pytest
 
 
-def test_bench_all_quick_reports_positive_figures(tmp_path) -> None:
+def test_bench_parts_quick_report_positive_figures(tmp_path) -> None:
+    """`bench rollout store run --quick --json`: every part but the learner (measured by its own
+    test below, so that CI runs it once), in one call."""
     # Ray's socket paths must stay under 107 bytes: a short private temp dir, not tmp_path
     env = {**os.environ, "RAY_TMPDIR": tempfile.mkdtemp(prefix="fgr-", dir="/tmp")}
-    p = subprocess.run([sys.executable, "-m", "forgetful.cli", "bench", "all", "--quick", "--json"],
-                       capture_output=True, text=True, timeout=1500, env=env)
+    p = subprocess.run([sys.executable, "-m", "forgetful.cli", "bench", "run", "rollout", "store", "--quick",
+                        "--json"], capture_output=True, text=True, timeout=1500, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads(p.stdout)
+    assert list(res) == ["rollout", "store", "run"]  # the parts asked for, in the benchmark's order
     want = {
         "rollout": ["steps_per_second", "raw_steps_per_second", "naive_steps_per_second", "ratio_vs_raw",
                     "ratio_vs_naive", "inference_only_steps_per_second_1", "raw_gymnasium_copies_steps_per_second_1",
                     "matmul_only_steps_per_second_1", "ceiling_ratio_vs_raw", "matmul_ceiling_ratio_vs_raw",
                     "ratio_1_actor_vs_ceiling"],
-        "learner": ["samples_per_second", "eager_samples_per_second", "ratio_vs_eager", "ceiling_samples_per_second",
-                    "ratio_vs_ceiling"],
         "store": ["ingest_mb_per_second", "raw_mb_per_second", "ratio_vs_raw", "delete_half_of_100k_seconds"],
         "run": ["seconds", "collect", "train", "publish", "delete", "evaluate"],
     }
@@ -61,6 +63,9 @@ def test_bench_learner_quick_reports_every_estimator() -> None:
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads(p.stdout)["learner"]
+    for k in ("samples_per_second", "eager_samples_per_second", "ratio_vs_eager", "ceiling_samples_per_second",
+              "ratio_vs_ceiling"):  # the headline (mlp-narrow) figures at the top
+        assert isinstance(res[k], (int, float)) and res[k] > 0, (k, res[k])
     assert set(res["per_estimator"]) == {"mlp-wide", "mlp-narrow", "lstm", "gru"}
     for arch, fig in res["per_estimator"].items():
         for k in ("samples_per_second", "eager_samples_per_second", "ratio_vs_eager", "ceiling_samples_per_second",
@@ -85,9 +90,21 @@ def test_bench_learner_quick_reports_every_estimator() -> None:
 
 
 def test_bench_rejects_unknown_part() -> None:
-    p = subprocess.run([sys.executable, "-m", "forgetful.cli", "bench", "gpu"], capture_output=True, text=True,
-                       timeout=60)
-    assert p.returncode == 2 and "unknown benchmark 'gpu'" in p.stderr and "Traceback" not in p.stderr
+    for args in (["gpu"], ["store", "gpu"]):  # alone, or beside a valid part: nothing is measured
+        p = subprocess.run([sys.executable, "-m", "forgetful.cli", "bench", *args], capture_output=True, text=True,
+                           timeout=60)
+        assert p.returncode == 2 and "unknown benchmark 'gpu'" in p.stderr and "Traceback" not in p.stderr
+        assert p.stdout == "" and len(p.stderr.strip().splitlines()) == 1, (args, p.stdout, p.stderr)
+
+
+def test_bench_all_is_every_part_in_order() -> None:
+    """`bench` with no part, or with `all` among them, measures every part once, in one order; the
+    two subprocess tests above measure them (rollout, store and run in one call; the learner)."""
+    from forgetful.runtime.bench import PARTS, parts_of
+
+    assert list(PARTS) == ["rollout", "learner", "store", "run"]
+    assert parts_of(["all"]) == parts_of(["run", "all", "store"]) == list(PARTS)
+    assert parts_of(["run", "rollout", "run"]) == ["rollout", "run"]
 
 
 def test_profile_eval_script_accounts_for_the_whole_evaluation() -> None:

@@ -784,7 +784,16 @@ def bench_run(quick: bool = False) -> dict:
 PARTS = {"rollout": bench_rollout, "learner": bench_learner, "store": bench_store, "run": bench_run}
 
 
-def run_bench(which: str, quick: bool) -> dict:
-    if which == "all":
-        return {k: f(quick) for k, f in PARTS.items()}
-    return {which: PARTS[which](quick)}
+def parts_of(names: list[str]) -> list[str]:
+    """The parts that ``names`` asks for, in PARTS order ("all": every part); an unknown name is a
+    one-line error naming it."""
+    from ..errors import ForgetfulError
+
+    for n in names:
+        if n not in (*PARTS, "all"):
+            raise ForgetfulError(f"unknown benchmark {n!r}; valid: {', '.join(PARTS)}, all")
+    return [k for k in PARTS if k in names or "all" in names]
+
+
+def run_bench(parts: list[str], quick: bool) -> dict:
+    return {k: PARTS[k](quick) for k in parts}

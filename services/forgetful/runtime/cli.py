@@ -93,16 +93,15 @@ def estimators_cmd(
 
 
 def bench_cmd(
-    which: str = typer.Argument("all", help="rollout, learner, store, run or all."),
+    which: list[str] = typer.Argument(None, help="One or more of rollout, learner, store, run, or all "
+                                                 "(the default)."),
     quick: bool = typer.Option(False, "--quick", help="Small budgets (seconds, for CI)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Measure rollout, learner, store and run speed against baselines measured in the same call."""
-    from .bench import PARTS, run_bench
+    from .bench import parts_of, run_bench
 
-    if which not in (*PARTS, "all"):
-        raise ForgetfulError(f"unknown benchmark {which!r}; valid: {', '.join(PARTS)}, all")
-    res = run_bench(which, quick)
+    res = run_bench(parts_of(which or ["all"]), quick)
     if as_json:
         typer.echo(json.dumps(res, indent=1, default=float))
         return

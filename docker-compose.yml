@@ -22,6 +22,10 @@ x-forgetful-image: &forgetful-image
       # 1: install only from the wheels in deploy/wheels/ (no index; see its README.md).
       OFFLINE: ${FORGETFUL_OFFLINE:-0}
   image: ${FORGETFUL_IMAGE:-forgetful:local}
+  # A tiny init (docker's tini) as PID 1 reaps Ray's orphaned processes and passes `docker compose
+  # stop`/`down`'s SIGTERM on to `ray start --block`: an idle node stops in 1-3 s. As PID 1 itself
+  # `ray` ignored the signal and every stop waited out the 10 s grace period (docs/deploy.md).
+  init: true
 
 x-ray-env: &ray-env
   # Ray 2.61 requires a shared token for its RPC, dashboard and job API.
@@ -97,9 +101,9 @@ services:
         condition: service_healthy
     healthcheck:
       test: ["CMD", "python", "/app/deploy/ray/healthcheck.py", "http://127.0.0.1:8265/api/version"]
-      interval: 10s
+      interval: 5s              # how soon `up --wait` and the services that wait see it healthy
       timeout: 8s
-      retries: 12
+      retries: 24
       start_period: 60s
     restart: unless-stopped
 
@@ -127,9 +131,9 @@ services:
     healthcheck:
       # The node's metrics agent answers once the node has joined the cluster.
       test: ["CMD", "python", "/app/deploy/ray/healthcheck.py", "http://127.0.0.1:8080/metrics"]
-      interval: 10s
+      interval: 5s              # how soon `up --wait` and the services that wait see it healthy
       timeout: 8s
-      retries: 12
+      retries: 24
       start_period: 60s
     restart: unless-stopped
 

@@ -62,9 +62,13 @@ SLOW = ["--env=pendulum", "--features=g", "--estimator=mlp-narrow", "--deletion=
 #: Steps of a round that a test interrupts: long enough (one environment copy per actor) that the
 #: interruption lands inside it.
 LONG_ROUND = 24000
-#: The round a Ray worker is killed in: about 25 s of collection here (4000 steps/s measured with
-#: 2 actors), so that the kill lands inside it, not between phases.
-KILL_ROUND = 100000
+#: The round a Ray worker is killed in, so that the kill (a few seconds after the round's collection
+#: starts: the log poll and `docker kill`) lands inside it, not between phases: 2 actors of one
+#: environment copy collected 2,100-2,300 steps/s on the AMD EPYC development machine (about 18 s a
+#: round; three runs) and 4,000 on the earlier Intel Xeon (10 s). The rate is in the fixture's
+#: timings (shown with -s); the fault asserted for round 1 fails the test if the round ever ends
+#: before the kill.
+KILL_ROUND = 40000
 
 pytestmark = pytest.mark.slow
 
@@ -411,6 +415,7 @@ def _worker_hosting_a_rollout_actor(stack) -> str:
 
 def test_killed_worker_during_collection_run_completes_exactly(stack):
     args = [*SLOW, "--rounds=2", f"--samples-per-round={KILL_ROUND}", "--run-id=kill", "--out=/results/kill"]
+    t0 = time.monotonic()
     stack.submit("kill", args)
     deadline = time.monotonic() + 300
     while True:  # the rollout actors are up: pick a worker container that runs one
@@ -426,10 +431,13 @@ def test_killed_worker_during_collection_run_completes_exactly(stack):
         time.sleep(0.5)
     assert not stack.read_json_if("/results/kill/state.json").get("completed_rounds"), "round 1 ended already"
     sh([stack.engine.docker, "kill", victim], 60)
+    stack.timings["kill run: submit to kill seconds"] = (t_kill := time.monotonic()) - t0
     status = stack.wait_job("kill", 600)
+    stack.timings["kill run: kill to job end seconds"] = time.monotonic() - t_kill
     logs = stack.job_logs("kill")
     assert status == "SUCCEEDED", logs[-5000:]
     res = stack.read_json("/results/kill/result.json")
+    stack.timings["kill run: round 2 collection steps/s"] = res["rounds"][1]["rollout_env_steps_per_second"]
     assert [r["collected_steps"] for r in res["rounds"]] == [KILL_ROUND, KILL_ROUND]
     held = 0
     for r in res["rounds"]:
@@ -439,7 +447,9 @@ def test_killed_worker_during_collection_run_completes_exactly(stack):
     assert int(stack.redis_cli("ZCARD", "fg:{kill}:idx")) == held
     f = res["rounds"][0]["faults"]
     assert f["restarted_actors"] + f["replaced_actors"] + f["phase_retries"] >= 1, f
+    t0 = time.monotonic()
     stack.compose("up", "--detach", "--wait", "--no-build", "ray-worker", timeout=300)  # back to 2 workers
+    stack.timings["kill run: worker back up seconds"] = time.monotonic() - t0
 
 
 def test_down_then_up_resumes_from_the_redis_volume(stack):
@@ -458,12 +468,14 @@ def test_down_then_up_resumes_from_the_redis_volume(stack):
     held = stack.redis_cli("ZCARD", "fg:{resume}:idx")
     t0 = time.monotonic()
     stack.compose("down", timeout=300)  # volumes kept
+    stack.timings["down seconds"] = (t1 := time.monotonic()) - t0
     stack.compose("up", "--detach", "--wait", "--no-build", "redis", "ray-head", "ray-worker", "prometheus",
                   timeout=600)
-    stack.timings["down + up --wait seconds"] = time.monotonic() - t0
+    stack.timings["up --wait seconds"] = (t2 := time.monotonic()) - t1
     assert int(stack.redis_cli("ZCARD", "fg:{resume}:idx")) >= int(held) > 0  # the volume kept the store
     stack.submit("resume-2", ["--resume=/results/resume"])
     status = stack.wait_job("resume-2", 600)
+    stack.timings["resumed job seconds"] = time.monotonic() - t2
     assert status == "SUCCEEDED", stack.job_logs("resume-2")[-5000:]
     res = stack.read_json("/results/resume/result.json")
     assert [r["round"] for r in res["rounds"]] == [1, 2, 3]

@@ -22,10 +22,6 @@ x-forgetful-image: &forgetful-image
       # 1: install only from the wheels in deploy/wheels/ (no index; see its README.md).
       OFFLINE: ${FORGETFUL_OFFLINE:-0}
   image: ${FORGETFUL_IMAGE:-forgetful:local}
-  # A tiny init (docker's tini) as PID 1 reaps Ray's orphaned processes and passes `docker compose
-  # stop`/`down`'s SIGTERM on to `ray start --block`: an idle node stops in 1-3 s. As PID 1 itself
-  # `ray` ignored the signal and every stop waited out the 10 s grace period (docs/deploy.md).
-  init: true
 
 x-ray-env: &ray-env
   # Ray 2.61 requires a shared token for its RPC, dashboard and job API.

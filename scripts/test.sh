@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Set up everything the test suite needs, then run it. Used verbatim by .ci/run.
-#   bash scripts/test.sh            the whole suite: every test but the full Brax check, then that
-#                                   check on its own (its budget printed)
-#   bash scripts/test.sh ARGS...    pytest ARGS (the full Brax check only if ARGS select -m brax_full)
+#   bash scripts/test.sh            the whole suite, in one pytest process (the full Brax check
+#                                   among it, its budget printed)
+#   bash scripts/test.sh ARGS...    pytest ARGS
 # Either way pytest prints the 15 slowest tests, and exits 5 (a failure here) when it collects none.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,13 +21,7 @@ if [ ${#missing[@]} -gt 0 ]; then
 fi
 # A private Ray temp dir: tests never touch /tmp/ray of the user.
 export RAY_TMPDIR=${RAY_TMPDIR:-$(mktemp -d /tmp/forgetful-ray-XXXX)}
-# Compiled JAX code (Brax's PPO step, the estimator's training loops) kept on disk: the second
-# pytest pass and the CLI processes the tests start reuse what the first compiled.
+# Compiled JAX code (Brax's PPO step, the estimator's training loops) kept on disk: the CLI
+# processes the tests start, and the next run of the suite, reuse what was compiled.
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$HOME/.cache/forgetful/jax}
-pytest=(.venv/bin/python -m pytest --durations=15)
-if [ $# -gt 0 ]; then
-  exec "${pytest[@]}" "$@"
-fi
-"${pytest[@]}"
-echo "--- the full Brax check (-m brax_full), once"
-exec "${pytest[@]}" -m brax_full
+exec .venv/bin/python -m pytest --durations=15 "$@"

@@ -350,6 +350,8 @@ def test_context_sampling_uniform_trains_and_validates_on_uniform_contexts(tmp_p
                                     **cfg))
     m = json.loads((out / "manifest.json").read_text())
     assert m["context_sampling"] == "uniform" and m["hyperparameters"]["learning_rate"] == "lin_1e-3"
+    js = json.loads((out / "j_star.json").read_text())  # baselines=False: J* alone, no value of information
+    assert "j_default" not in js and "j_random" not in js and "value_of_information" not in js["summary"]
     assert drawn == [(6, 3, "uniform"), (2, 3 + T.VALIDATION_SEED_OFFSET, "uniform")]  # training, validation
     tr = load_contexts(out / "train_contexts.json")
     assert np.array_equal(tr.values, sample_train("lunarlander", "GRAVITY_X", 6, 3, "uniform").values)

@@ -1,9 +1,9 @@
 """A tiny Brax universal-policy run end to end (Brax's own PPO trainer, the context wrappers).
 
-Slow on CPU (jit compilation of the MJX pipeline dominates: minutes, not seconds), so marked
-``brax``; deselect with ``-m "not brax"``. The suite trains once without the J* baselines; the full
-check (``brax_full``: the same training plus the default-context and random-policy baselines of
-``j_star.json``) is left out by default and run once by ``scripts/test.sh``, its budget printed.
+Slow on CPU (jit compilation of the MJX pipeline dominates: a minute or more, not seconds), so
+marked ``brax``; deselect with ``-m "not brax"``. The suite trains once, with the default-context
+and random-policy baselines of ``j_star.json``, and prints that budget. (``--no-baselines`` is the
+same code for every backend, ``compute_j_star``; ``tests/test_policy.py`` checks it.)
 """
 
 from __future__ import annotations
@@ -28,11 +28,10 @@ STEPS = 200
 J_STAR = {"--eval-episodes": "1", "--eval-sets": "1", "--eval-set-size": "3", "--eval-max-steps": "10"}
 
 
-def _train_policy(out: Path, baselines: bool) -> None:
+def _train_policy(out: Path) -> None:
     cmd = [FORGETFUL, "train-policy", "--env", "brax-halfcheetah", "--features", "mass_torso,friction",
            "--steps", str(STEPS), "--seed", "1", "--out", str(out), "--hp", json.dumps(TINY), "--no-progress",
-           *[x for kv in J_STAR.items() for x in kv], "--train-contexts", "5",
-           "--baselines" if baselines else "--no-baselines"]
+           *[x for kv in J_STAR.items() for x in kv], "--train-contexts", "5", "--baselines"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=1500,
                        env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert r.returncode == 0, r.stderr[-3000:]
@@ -61,20 +60,13 @@ def _check_artifact(out: Path) -> None:
     assert js.shape == (1, 3) and np.all(np.isfinite(js))
 
 
-def test_tiny_brax_train_policy_end_to_end(tmp_path):
-    out = tmp_path / "brax-halfcheetah"
-    _train_policy(out, baselines=False)
-    _check_artifact(out)
-    assert "j_default" not in json.loads((out / "j_star.json").read_text())
-
-
-@pytest.mark.brax_full
-def test_full_brax_train_policy_with_baselines(tmp_path, capsys):
+def test_tiny_brax_train_policy_end_to_end(tmp_path, capsys):
+    """The full Brax check, once per suite: train, load, act, J* and both baselines."""
     with capsys.disabled():
         print(f"\nfull Brax check budget: brax-halfcheetah, {STEPS} PPO steps, hyperparameters {json.dumps(TINY)}, "
               f"J* {' '.join(f'{k} {v}' for k, v in J_STAR.items())}, with the baselines")
     out = tmp_path / "brax-halfcheetah"
-    _train_policy(out, baselines=True)
+    _train_policy(out)
     _check_artifact(out)
     data = json.loads((out / "j_star.json").read_text())
     for k in ("j_default", "j_random"):

@@ -108,7 +108,7 @@ ACCEPTANCE = {  # folder: (issue thresholds, met now?, the level tested as a reg
     "lunarlander-GRAVITY_X+GRAVITY_Y": ({"min-share-beats-default": 0.85, "min-j-star-mean": 150, "min-abs-j-star": 10},
                                         False, {"min-share-beats-default": 0.89, "min-j-star-mean": 45,
                                                 "min-abs-j-star": 0.19}),
-    "pendulum-g+l": ({"min-share-beats-default": 0.85}, False, {"min-share-beats-default": 0.83}),
+    "pendulum-g+l": ({"min-share-beats-default": 0.85}, True, {"min-share-beats-default": 0.90}),
     # three attempts at the paper's budget missed 70%: docs/policies.md states the measured level
     # of the best (shipped) one as acrobot's threshold, as issue 15 allows
     "acrobot-LINK_MASS_1+LINK_LENGTH_1": ({"min-share-beats-default": 0.64}, True, {"min-share-beats-default": 0.64}),

@@ -418,3 +418,28 @@ PAPER_SCALE_CELLS: list[tuple[str, str]] = [
     ("| deletion (best alpha < 1) lowers the gap of lstm against alpha = 1 (fixed-steps) |",
      "| -0.072 [-0.129, -0.017] over 3 environment(s) | reproduced |"),
 ]
+
+
+def test_a_retrained_policys_runs_find_their_artifact_by_digest() -> None:
+    """The paper-scale Pendulum (g, l) runs used the SAC seed-0 artifact, which a retraining replaced
+    in services/forgetful/policies/ (docs/policies.md): the report reads the value of information
+    of the artifact whose digest the runs recorded, kept in policy-attempts/, not the shipped one's."""
+    from forgetful.experiments.paper import cell_value_of_information
+    from forgetful.experiments.report import _j_star_table
+    from forgetful.policy.shipped import shipped_policy_dir
+    from forgetful.runtime.config import policy_digest
+
+    root = Path(__file__).resolve().parents[1]
+    es = [e for e in load_results(root / "docs" / "results" / "paper" / "pendulum") if e.estimator == "lstm"]
+    assert es and {e.policy_digest for e in es} == {"23fab68854a3b5bb"}
+    kept = root / "policy-attempts" / "pendulum-g+l-sac-100k-seed0-shipped-before"
+    assert policy_digest(kept) == "23fab68854a3b5bb" != policy_digest(shipped_policy_dir("pendulum", "g,l"))
+    data, where = _j_star_table(json.loads(es[0].path.read_text()))
+    assert Path(where) == kept / "j_star.json"
+    assert data == json.loads((kept / "j_star.json").read_text())
+    vois = cell_value_of_information(es)
+    assert {round(v["share_j_star_beats_default"], 3) for v in vois.values()} == {0.834}
+    # a run without a digest keeps the old lookup (its own folder, else the shipped one)
+    d = json.loads(es[0].path.read_text())
+    d["policy"].pop("digest")
+    assert Path(_j_star_table(d)[1]) == shipped_policy_dir("pendulum", "g,l") / "j_star.json"

@@ -112,8 +112,30 @@ def _num(x) -> float | None:
 _JSTAR_CACHE: dict[str, dict | None] = {}
 
 
+#: where a policy that was shipped once is kept after a retraining replaced it (a checkout only;
+#: an installed package has no such folder)
+ATTEMPTS = Path(__file__).resolve().parents[3] / "policy-attempts"
+
+_DIGESTS: dict[str, str | None] = {}
+
+
+def _digest_of(folder: Path) -> str | None:
+    from ..runtime.config import policy_digest
+
+    key = str(folder)
+    if key not in _DIGESTS:
+        try:
+            _DIGESTS[key] = policy_digest(folder)
+        except (OSError, ForgetfulError):
+            _DIGESTS[key] = None
+    return _DIGESTS[key]
+
+
 def _j_star_table(d: dict) -> tuple[dict | None, str]:
-    """The policy's ``j_star.json`` (the run's own artifact folder, else the shipped one)."""
+    """The policy's ``j_star.json``: of the run's own artifact folder, the shipped one and the
+    folders of ``policy-attempts/``, the one whose digest is the run's (a shipped policy retrained
+    since is found where its artifact was kept); without such a match, the run's own folder, else
+    the shipped one."""
     from ..policy.shipped import shipped_policy_dir
 
     c = d["config"]
@@ -125,6 +147,12 @@ def _j_star_table(d: dict) -> tuple[dict | None, str]:
         cands.append(shipped_policy_dir(c["env"], c["features"]))
     except (ForgetfulError, KeyError, ValueError):
         pass
+    digest = (d.get("policy") or {}).get("digest")
+    if digest:
+        kept = sorted(p for p in ATTEMPTS.iterdir() if p.is_dir()) if ATTEMPTS.is_dir() else []
+        match = next((p for p in [*cands, *kept] if (p / "j_star.json").is_file() and _digest_of(p) == digest), None)
+        if match is not None:
+            cands.insert(0, match)
     for p in cands:
         f = p / "j_star.json"
         key = str(f)

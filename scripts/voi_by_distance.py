@@ -1,5 +1,5 @@
 """Where a policy's J* beats its default-context return, by how far each evaluation context lies
-from the default one (docs/policies.md, "Why 85% is out of reach on Pendulum (g, l)").
+from the default one (docs/policies.md, "Pendulum (g, l): near ties, and what three seeds showed").
 
     .venv/bin/python scripts/voi_by_distance.py ARTIFACT [ARTIFACT ...]
 

@@ -1,5 +1,5 @@
 """The share of contexts where J* beats the default context, remeasured on fresh evaluation sets
-(docs/policies.md, "Why 85% is out of reach on Pendulum (g, l)").
+(docs/policies.md, "Pendulum (g, l): near ties, and what three seeds showed").
 
     .venv/bin/python scripts/voi_fresh_sets.py ARTIFACT [--sets N] [--first-seed S] [--episodes E]
 

@@ -393,7 +393,8 @@ def test_docs_results_paper_scale_rows_match_the_report() -> None:
 
     root = Path(__file__).resolve().parents[1]
     doc = (root / "docs" / "results.md").read_text()
-    section = doc[doc.index("## At the paper's scale"):doc.index("## The supervised exclusion experiment")]
+    # up to the seed-1 Pendulum rerun, whose lines its own test checks against its own report
+    section = doc[doc.index("## At the paper's scale"):doc.index("### The Pendulum grid with the seed-1 policy")]
     table_lines = [line for line in section.splitlines() if line.startswith("|")]
     assert len(table_lines) >= 20, table_lines
     es = load_results(root / "docs" / "results" / "paper")
@@ -420,7 +421,7 @@ PAPER_SCALE_CELLS: list[tuple[str, str]] = [
 ]
 
 
-def test_a_retrained_policys_runs_find_their_artifact_by_digest() -> None:
+def test_a_retrained_policys_runs_find_their_artifact_by_digest(tmp_path) -> None:
     """The paper-scale Pendulum (g, l) runs used the SAC seed-0 artifact, which a retraining replaced
     in services/forgetful/policies/ (docs/policies.md): the report reads the value of information
     of the artifact whose digest the runs recorded, kept in policy-attempts/, not the shipped one's."""
@@ -442,4 +443,32 @@ def test_a_retrained_policys_runs_find_their_artifact_by_digest() -> None:
     # a run without a digest keeps the old lookup (its own folder, else the shipped one)
     d = json.loads(es[0].path.read_text())
     d["policy"].pop("digest")
+    d["policy"]["dir"] = str(tmp_path / "not-here")
     assert Path(_j_star_table(d)[1]) == shipped_policy_dir("pendulum", "g,l") / "j_star.json"
+    d["policy"]["dir"] = str(kept)
+    assert Path(_j_star_table(d)[1]) == kept / "j_star.json"
+
+
+def test_docs_results_seed1_pendulum_rows_match_its_report() -> None:
+    """docs/results.md's section on the Pendulum (g, l) grid rerun with the seed-1 policy copies its
+    table lines from the report of docs/results/paper-pendulum-sac-seed1/, whose runs all used that
+    policy (the shipped one) and none of the seed-0 grid's."""
+    from forgetful.experiments.report import report_markdown, seed_split
+    from forgetful.policy.shipped import shipped_policy_dir
+    from forgetful.runtime.config import policy_digest
+
+    root = Path(__file__).resolve().parents[1]
+    doc = (root / "docs" / "results.md").read_text()
+    section = doc[doc.index("### The Pendulum grid with the seed-1 policy"):doc.index("## The supervised exclusion experiment")]
+    table_lines = [line for line in section.splitlines() if line.startswith("|") and not line.startswith("|---")]
+    assert len(table_lines) >= 8, table_lines
+    folder = root / "docs" / "results" / "paper-pendulum-sac-seed1"
+    es = load_results(folder)
+    assert len(es) == 240 and {e.policy_digest for e in es} == {policy_digest(shipped_policy_dir("pendulum", "g,l"))}
+    md = set(report_markdown(es, seed_split(es), "lstm", "docs/results/paper-pendulum-sac-seed1").splitlines())
+    old = load_results(root / "docs" / "results" / "paper" / "pendulum")
+    md_old = set(report_markdown(old, seed_split(old), "lstm", "docs/results/paper/pendulum").splitlines())
+    for line in table_lines:
+        # each line is either the new grid's own, or the seed-0 grid's quoted beside it (marked so)
+        assert line in md or line in md_old, line
+    assert any(line in md and line not in md_old for line in table_lines)

@@ -464,7 +464,10 @@ def test_docs_results_seed1_pendulum_rows_match_its_report() -> None:
     assert len(table_lines) >= 8, table_lines
     folder = root / "docs" / "results" / "paper-pendulum-sac-seed1"
     es = load_results(folder)
-    assert len(es) == 240 and {e.policy_digest for e in es} == {policy_digest(shipped_policy_dir("pendulum", "g,l"))}
+    # the seed-1 artifact (shipped since 2026-12-19); a later retraining would keep it in policy-attempts/
+    assert len(es) == 240 and {e.policy_digest for e in es} == {"a0640877ffbd49ca"}
+    assert "a0640877ffbd49ca" in {policy_digest(p.parent) for p in [shipped_policy_dir("pendulum", "g,l") / "x",
+                                                                    *(root / "policy-attempts").glob("*/manifest.json")]}
     md = set(report_markdown(es, seed_split(es), "lstm", "docs/results/paper-pendulum-sac-seed1").splitlines())
     old = load_results(root / "docs" / "results" / "paper" / "pendulum")
     md_old = set(report_markdown(old, seed_split(old), "lstm", "docs/results/paper/pendulum").splitlines())

@@ -304,3 +304,22 @@ def test_voi_by_feature_script_agrees_with_the_stored_summary() -> None:
     bad = subprocess.run([sys.executable, str(root / "scripts" / "voi_by_feature.py"), "GRAVITY_Z=0,1",
                           str(folder)], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and "GRAVITY_Z" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_lander_rest_probe_sets_the_real_lander_down_and_reports_its_outcome() -> None:
+    """scripts/lander_rest_probe.py (docs/policies.md, "LunarLander: where the landers fail"): at
+    the default gravity every set-down comes to rest on the pad (Box2D put the body to sleep, the
+    environment ended the episode), under strong sideways gravity none does, and the outcome is the
+    environment's own: the lander slid or went down, never a rest."""
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("lander_rest_probe", root / "scripts" / "lander_rest_probe.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    assert probe.rest_found(0.0, -10.0) == len(probe.VARIANTS)
+    assert probe.rest_found(5.0, -5.0) == 0
+    kind, steps = probe.rest_outcome(5.0, -5.0)
+    assert kind in ("slid out", "hull down") and 0 < steps < probe.STEPS
+    kind, steps = probe.rest_outcome(0.0, -10.0)
+    assert kind == "rest" and steps < probe.STEPS

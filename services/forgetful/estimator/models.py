@@ -1,4 +1,4 @@
-"""The four estimator architectures of the paper, with their parameter and MAC counts.
+"""The four estimator architectures of the paper as PyTorch modules, with their parameter counts.
 
 ``mlp-wide`` (256, 128, 64) and ``mlp-narrow`` (128, 32, 32): ReLU MLPs over one history window.
 ``lstm`` and ``gru`` (hidden 32): one recurrent layer over the sequence of history windows of a
@@ -8,42 +8,12 @@ a linear layer to the context dimension.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
-from ..errors import ForgetfulError
-
-MLP_WIDTHS = {"mlp-wide": (256, 128, 64), "mlp-narrow": (128, 32, 32)}
-RNN_HIDDEN = {"lstm": 32, "gru": 32}
-ARCHITECTURES = ("mlp-wide", "mlp-narrow", "lstm", "gru")
-
-
-@dataclass(frozen=True)
-class EstimatorSpec:
-    """What is needed to rebuild an estimator: architecture and sizes.
-
-    Attributes:
-        arch: one of ``ARCHITECTURES``.
-        input_dim: length of one history window (see ``features.HistoryLayout``).
-        output_dim: number of context features.
-    """
-
-    arch: str
-    input_dim: int
-    output_dim: int
-
-    def __post_init__(self) -> None:
-        if self.arch not in ARCHITECTURES:
-            raise ForgetfulError(f"unknown estimator {self.arch!r}; valid: {', '.join(ARCHITECTURES)}")
-        if self.input_dim <= 0 or self.output_dim <= 0:
-            raise ForgetfulError(f"estimator sizes must be positive, got input {self.input_dim}, "
-                                 f"output {self.output_dim}")
-
-    @property
-    def recurrent(self) -> bool:
-        return self.arch in RNN_HIDDEN
+# names, sizes and MAC counts are torch-free (the command line checks --estimator without torch);
+# imported here too, as before
+from .architectures import ARCHITECTURES, MLP_WIDTHS, RNN_HIDDEN, EstimatorSpec, count_macs  # noqa: F401
 
 
 class MLPEstimator(nn.Module):
@@ -92,22 +62,6 @@ def build(spec: EstimatorSpec) -> nn.Module:
 
 def count_params(model: nn.Module) -> int:
     return int(sum(p.numel() for p in model.parameters()))
-
-
-def count_macs(spec: EstimatorSpec) -> int:
-    """Multiply-accumulates of one forward step (one history window).
-
-    Linear layers: in * out. Recurrent cells are counted the way the paper's table counts them
-    (reproduced exactly for input 23, output 2): every gate's input and hidden matmuls plus its two
-    bias additions, ``g * h * (in + h + 2)`` for ``g`` gates, plus the element-wise gate products,
-    ``8 h`` for the LSTM and ``7 h`` for the GRU.
-    """
-    if spec.recurrent:
-        h = RNN_HIDDEN[spec.arch]
-        gates, elementwise = (4, 8) if spec.arch == "lstm" else (3, 7)
-        return gates * h * (spec.input_dim + h + 2) + elementwise * h + h * spec.output_dim
-    dims = (spec.input_dim, *MLP_WIDTHS[spec.arch], spec.output_dim)
-    return int(sum(a * b for a, b in zip(dims[:-1], dims[1:])))
 
 
 def describe(input_dim: int = 23, output_dim: int = 2) -> list[dict]:

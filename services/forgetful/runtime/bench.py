@@ -57,8 +57,11 @@ def _policy_dir(env: str, features: tuple[str, ...], work: Path) -> Path:
     except ForgetfulError:
         out = work / f"policy-{env}"
         if not (out / "manifest.json").exists():
+            # one validation, at the end, on one context (the default 20 of them on 8 contexts
+            # were most of this stand-in's time: 1000-step HalfCheetah episodes)
             train_policy(PolicyConfig(env=env, features=features, out=out, steps=300, n_eval_sets=1,
                                       eval_set_size=1, eval_episodes=1, baselines=False, progress=False,
+                                      val_every=300, val_contexts=1,
                                       overrides={"learning_starts": 100} if env != "pendulum" else None))
         return out
 
@@ -324,7 +327,7 @@ def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJO
                 res: dict = {"features": list(feats), "num_envs_per_actor": num_envs, "budget": budget}
                 # (a) raw random-action stepping, same layout: 1 process and 2 processes in
                 # parallel, both in the paired repetitions below
-                secs = 1.0 if quick else 3.0
+                secs = 0.5 if quick else 3.0
                 if env == "pendulum":  # gymnasium's Pendulum copies stepped one by one, for comparison
                     res["raw_gymnasium_copies_steps_per_second_1"] = _raw_steps(env, num_envs, secs,
                                                                                 gymnasium_copies=True)

@@ -16,8 +16,8 @@ from pathlib import Path
 
 from ..envs import get_spec
 from ..errors import ForgetfulError
-from ..estimator.models import ARCHITECTURES
-from ..estimator.training import PROTOCOLS, TrainConfig
+from ..estimator.architectures import ARCHITECTURES
+from ..estimator.protocol import PROTOCOLS, TrainConfig
 from ..store import STRATEGIES, Deletion
 from ..store.deletion import DEFAULT_ALPHA_SET
 

@@ -30,7 +30,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 MUJOCO_ENV = "halfcheetah"
 #: env copies per rollout actor in the rollout figures (and their raw baseline), and the step budget
@@ -69,6 +68,8 @@ def _policy_dir(env: str, features: tuple[str, ...], work: Path) -> Path:
 def _setup_run(env: str, features: tuple[str, ...], arch: str, pdir: Path, url: str, run_id: str,
                num_envs: int):
     """A store with a schema and a published estimator version 1, so round 2 runs the estimator."""
+    import torch
+
     from ..estimator.models import build
     from ..estimator.table import WeightsTable
     from ..estimator.weights import serialise
@@ -139,6 +140,8 @@ def _raw_worker(env: str, num_envs: int, seconds: float, seed: int, barrier, que
     The barrier excludes process start-up and env construction and makes the two really run side
     by side; ``queue`` receives ``(steps, start, end)``.
     """
+    import torch
+
     torch.set_num_threads(1)
     venv = _raw_venv(env, num_envs, seed)
     _raw_run(venv, num_envs, steps=num_envs * 4)  # warm-up: first allocations
@@ -213,6 +216,7 @@ def _matmul_steps(layers: list, num_envs: int, seconds: float) -> float:
     """Steps/s if an acting step were nothing but its networks' matrix products (``F.linear`` of
     every layer on a batch of ``num_envs`` rows, float32, one thread): the arithmetic floor of
     acting on this core, with no activation, no env, no Python around it."""
+    import torch
     import torch.nn.functional as F
 
     gen = torch.Generator().manual_seed(0)
@@ -299,6 +303,7 @@ ROLLOUT_REPS = 5
 def bench_rollout(quick: bool = False, envs: tuple[str, ...] = ("pendulum", MUJOCO_ENV),
                   arch: str = "mlp-narrow") -> dict:
     import ray
+    import torch
 
     from ..envs import get_spec
     from ..rollout.worker import RolloutWorker, split_budget
@@ -443,6 +448,8 @@ LEARNER_STEPS = {"mlp": (200, 128), "rnn": (100, 16)}
 def _learner_case(arch: str, quick: bool, rng) -> tuple:
     """(model, recurrent, data, batches, samples) of one estimator's learner figure: pendulum's
     history window (19 inputs), one context feature, minibatches drawn without replacement."""
+    import torch
+
     from ..estimator.models import EstimatorSpec, build
 
     spec = EstimatorSpec(arch, 19, 1)
@@ -475,6 +482,8 @@ def _eager_profile(model, recurrent: bool, data: tuple, batches, steps: int) -> 
     Adam step), each timed on its own over ``steps`` steps: where the eager loop's time goes."""
     import copy
 
+    import torch
+
     m = copy.deepcopy(model)
     opt = torch.optim.Adam(m.parameters(), lr=1e-3)
     parts = np.zeros(3)
@@ -503,6 +512,8 @@ def _eager_profile(model, recurrent: bool, data: tuple, batches, steps: int) -> 
 def _learner_products(model, recurrent: bool) -> list[tuple[int, int]]:
     """(in, out) of every weight matrix one training sample passes through (for a recurrent model,
     its input, recurrent and head matrices at every time step)."""
+    import torch
+
     if not recurrent:
         return [(lin.in_features, lin.out_features) for lin in model.net if isinstance(lin, torch.nn.Linear)]
     rnn, head = model.rnn, model.head
@@ -518,6 +529,7 @@ def _learner_ceiling(model, recurrent: bool, seconds: float, rows: int = 4096) -
     minibatch of 64 rows the call overhead of these small layers dominates). For a recurrent
     model the time steps are counted as rows, as if they did not depend on each other, so its
     ceiling is an upper bound that ignores the recurrence and the gate arithmetic."""
+    import torch
     import torch.nn.functional as F
 
     gen = torch.Generator().manual_seed(0)
@@ -539,6 +551,8 @@ def _learner_ceiling(model, recurrent: bool, seconds: float, rows: int = 4096) -
 
 def _train_round_vs_bare(quick: bool) -> dict:
     """``train_round`` (mlp-narrow) against a bare eager loop on the same model, batch and data."""
+    import torch
+
     from ..estimator.features import HistoryLayout
     from ..estimator.models import EstimatorSpec, build
     from ..estimator.training import TrainConfig, make_example, train_round
@@ -631,6 +645,8 @@ def _adaptive_candidates(quick: bool) -> dict:
     what ``learner/adaptive.py`` did before for every estimator) against together (``train_rounds_together``, one
     compiled call per chunk for all); seconds per round, median of alternating repetitions. (The
     rule groups only recurrent candidates; the MLP figure is the measurement behind that.)"""
+    import torch
+
     from ..estimator.features import HistoryLayout
     from ..estimator.models import EstimatorSpec, build
     from ..estimator.training import TrainConfig, make_example, train_round, train_rounds_together
@@ -679,6 +695,8 @@ def bench_learner(quick: bool = False, archs: tuple[str, ...] = ("mlp-wide", "ml
     and against the arithmetic ceiling; all measured in this call. The top-level figures are
     mlp-narrow's (the demo's estimator)."""
     import copy
+
+    import torch
 
     from ..estimator.fused import EagerTrainer, make_trainer
 

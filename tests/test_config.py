@@ -52,6 +52,31 @@ def test_run_help_lists_every_config_field_with_its_default() -> None:
             if f not in cli_fields(cls)] == ["policy_digest"]
 
 
+def test_command_line_parses_and_checks_flags_without_torch() -> None:
+    """`forgetful run --help`, the default RunConfig, a refused flag and `bench`'s part names
+    import neither torch nor JAX (they cost seconds per process; docs/benchmarks.md)."""
+    code = ("import contextlib, io, sys\n"
+            "import forgetful.cli as cli\n"
+            "from forgetful.errors import ForgetfulError\n"
+            "from forgetful.runtime.bench import parts_of\n"
+            "from forgetful.runtime.config import RunConfig\n"
+            "sys.argv = ['forgetful', 'run', '--help']\n"
+            "with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
+            "    cli.main()\n"
+            "RunConfig().validated()\n"
+            "try:\n"
+            "    RunConfig(alpha=7.0).validated()\n"
+            "except ForgetfulError:\n"
+            "    pass\n"
+            "else:\n"
+            "    raise SystemExit('alpha=7 was accepted')\n"
+            "parts_of(['all'])\n"
+            "print(sorted(m for m in ('torch', 'jax') if m in sys.modules))\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "[]", p.stdout
+
+
 def test_user_set_environment_variables_are_documented_in_the_help() -> None:
     rows = _help_rows()
     assert "env var: FORGETFUL_REDIS_APPENDFSYNC" in rows["--appendfsync"]

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Set up everything the test suite needs, then run it. Used verbatim by .ci/run.
-#   bash scripts/test.sh            the whole suite, in one pytest process (the full Brax check
-#                                   among it, its budget printed)
+#   bash scripts/test.sh            the whole suite, on two pytest-xdist workers (the full Brax
+#                                   check among it, its budget printed)
 #   bash scripts/test.sh ARGS...    pytest ARGS
 # Either way pytest prints the 15 slowest tests, and exits 5 (a failure here) when it collects none.
 set -euo pipefail
@@ -24,4 +24,10 @@ export RAY_TMPDIR=${RAY_TMPDIR:-$(mktemp -d /tmp/forgetful-ray-XXXX)}
 # Compiled JAX code (Brax's PPO step, the estimator's training loops) kept on disk: the CLI
 # processes the tests start, and the next run of the suite, reuse what was compiled.
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$HOME/.cache/forgetful/jax}
-exec .venv/bin/python -m pytest --durations=15 "$@"
+# Two pytest-xdist workers (FORGETFUL_TEST_WORKERS: a count, "auto" for one per core, 0 for one
+# process), each given a whole test file at a time, so that a file's module fixtures (the compose
+# stack, a Ray cluster) are built once; files with a test marked slow go first (tests/conftest.py).
+# Much of the suite waits on servers, containers and subprocesses: on the 2-core development
+# machine two workers took the suite from 24 to 17 minutes (docs/benchmarks.md).
+exec .venv/bin/python -m pytest --durations=15 -n "${FORGETFUL_TEST_WORKERS:-2}" --dist loadfile \
+  --no-loadscope-reorder "$@"

@@ -28,6 +28,15 @@ def pytest_configure(config: pytest.Config) -> None:
         os.environ["RAY_TMPDIR"] = _OWN_RAY_TMP
 
 
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The files that hold a test marked ``slow`` run first, in their usual order. scripts/test.sh
+    runs the suite on two pytest-xdist workers, one file at a time each (``--dist loadfile``):
+    started first, the longest end-to-end checks overlap each other and the short tests fill the
+    gaps, instead of one of them running alone at the end."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)  # stable: the order within is kept
+
+
 def pytest_unconfigure(config: pytest.Config) -> None:
     if _OWN_RAY_TMP:
         shutil.rmtree(_OWN_RAY_TMP, ignore_errors=True)

@@ -13,6 +13,7 @@ import tempfile
 import pytest
 
 
+@pytest.mark.slow
 def test_bench_parts_quick_report_positive_figures(tmp_path) -> None:
     """`bench rollout store run --quick --json`: every part but the learner (measured by its own
     test below, so that CI runs it once), in one call."""
@@ -56,6 +57,7 @@ def test_bench_parts_quick_report_positive_figures(tmp_path) -> None:
         assert 0 < res["rollout"][k] < 1, (k, res["rollout"][k])
 
 
+@pytest.mark.slow
 def test_bench_learner_quick_reports_every_estimator() -> None:
     """Each estimator's compiled loop against the eager loop and the arithmetic ceiling, measured
     in the same call (figures present and positive, never a time)."""

@@ -62,12 +62,11 @@ SLOW = ["--env=pendulum", "--features=g", "--estimator=mlp-narrow", "--deletion=
 #: Steps of a round that a test interrupts: long enough (one environment copy per actor) that the
 #: interruption lands inside it.
 LONG_ROUND = 24000
-#: The round a Ray worker is killed in, so that the kill (a few seconds after the round's collection
-#: starts: the log poll and `docker kill`) lands inside it, not between phases: 2 actors of one
-#: environment copy collected 2,100-2,300 steps/s on the AMD EPYC development machine (about 18 s a
-#: round; three runs) and 4,000 on the earlier Intel Xeon (10 s). The rate is in the fixture's
-#: timings (shown with -s); the fault asserted for round 1 fails the test if the round ever ends
-#: before the kill.
+#: Steps of each round of the run whose Ray worker is killed, so that the kill lands inside a
+#: collection, not between phases: 2 actors of one environment copy collected 2,100-2,300 steps/s
+#: on the AMD EPYC development machine (about 18 s a round; three runs) and 4,000 on the earlier
+#: Intel Xeon (10 s), while training a round takes about a second. The rate is in the fixture's
+#: timings (shown with -s).
 KILL_ROUND = 40000
 
 pytestmark = pytest.mark.slow
@@ -426,10 +425,15 @@ def test_killed_worker_during_collection_run_completes_exactly(stack):
             assert stack.job_status("kill") in ("PENDING", "RUNNING"), stack.job_logs("kill")[-4000:]
             assert time.monotonic() < deadline, "no rollout actor started on a worker"
             time.sleep(1)
-    while "round 1/2: collect" not in stack.job_logs("kill"):  # the driver's progress line
+    # Collecting: its trajectories are reaching the store (redis-cli answers in a fraction of a
+    # second; `ray job logs` and the state API calls above start Python in the head container, which
+    # takes seconds on a loaded machine). The kill lands in round 1's collection, or in round 2's
+    # where picking the victim outlasted round 1.
+    while not int(stack.redis_cli("ZCARD", "fg:{kill}:idx") or 0):
         assert time.monotonic() < deadline, "round 1's collection never started"
-        time.sleep(0.5)
-    assert not stack.read_json_if("/results/kill/state.json").get("completed_rounds"), "round 1 ended already"
+        time.sleep(0.2)
+    killed_in = len(stack.read_json_if("/results/kill/state.json").get("completed_rounds") or []) + 1
+    assert killed_in <= 2, "both rounds ended before the kill"
     sh([stack.engine.docker, "kill", victim], 60)
     stack.timings["kill run: submit to kill seconds"] = (t_kill := time.monotonic()) - t0
     status = stack.wait_job("kill", 600)
@@ -445,8 +449,11 @@ def test_killed_worker_during_collection_run_completes_exactly(stack):
         assert r["store_trajectories"] == held
         held -= r["deleted_trajectories"]
     assert int(stack.redis_cli("ZCARD", "fg:{kill}:idx")) == held
-    f = res["rounds"][0]["faults"]
-    assert f["restarted_actors"] + f["replaced_actors"] + f["phase_retries"] >= 1, f
+    # The round killed in records the restart (or the next round, where the kill came just after
+    # the collection: a dead rollout actor is found when the next collection calls it).
+    faults = [r["faults"] for r in res["rounds"][killed_in - 1:]]
+    assert any(f["restarted_actors"] + f["replaced_actors"] + f["phase_retries"] >= 1 for f in faults), faults
+    stack.timings["kill run: killed in round"] = killed_in
     t0 = time.monotonic()
     stack.compose("up", "--detach", "--wait", "--no-build", "ray-worker", timeout=300)  # back to 2 workers
     stack.timings["kill run: worker back up seconds"] = time.monotonic() - t0

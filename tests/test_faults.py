@@ -231,6 +231,7 @@ def _wait_for_line(proc: subprocess.Popen, needle: str, timeout: float) -> str:
     raise AssertionError(f"no {needle!r} on stderr within {timeout} s; so far:\n{seen.decode(errors='replace')[-3000:]}")
 
 
+@pytest.mark.slow
 def test_driver_killed_then_resume_matches_uninterrupted(ray_cluster, baseline, server, tmp_path) -> None:
     """SIGKILL `forgetful run` (driver, local cluster and all) once round 1 is complete; a first
     `forgetful run --resume DIR --redis URL` is stopped by SIGTERM, a second finishes the run with

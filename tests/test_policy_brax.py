@@ -60,6 +60,7 @@ def _check_artifact(out: Path) -> None:
     assert js.shape == (1, 3) and np.all(np.isfinite(js))
 
 
+@pytest.mark.slow
 def test_tiny_brax_train_policy_end_to_end(tmp_path, capsys):
     """The full Brax check, once per suite: train, load, act, J* and both baselines."""
     with capsys.disabled():

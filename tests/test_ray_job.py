@@ -304,6 +304,7 @@ def test_failing_entrypoint_is_reported_failed(ray_cluster):
     assert ray_cluster.status(sid) == "FAILED"
 
 
+@pytest.mark.slow
 def test_forgetful_run_as_ray_job(ray_cluster, tmp_path):
     """The tiny run of the brief, submitted with `ray job submit`; needs `forgetful run`."""
     out = tmp_path / "job"

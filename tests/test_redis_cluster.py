@@ -221,6 +221,7 @@ def test_short_experiment_on_the_cluster(cluster, ray_cluster, tmp_path):
     assert on_master and sorted(on_master) == sorted(everywhere)
 
 
+@pytest.mark.slow
 def test_master_killed_mid_collection_fails_over_and_loses_nothing(cluster, ray_cluster, tmp_path):
     """SIGKILL of the master holding the run's slot while round 1 collects: its replica takes
     over; the run either rides it out or stops with one line naming the resume command, and the

@@ -121,6 +121,7 @@ def test_malformed_config_is_refused_with_one_line_and_exit_2(tmp_path, body, ne
     assert not (tmp_path / "o" / "runs").exists()
 
 
+@pytest.mark.slow
 def test_sweep_runs_in_parallel_survives_sigterm_and_resumes(tmp_path, ray_tmp) -> None:
     cfg = _tiny_yaml(tmp_path / "tiny.yaml")
     out = tmp_path / "sweep"
@@ -237,6 +238,7 @@ def _write_child_config(run_dir: Path, cfg) -> None:
     (run_dir / CONFIG_FILE).write_text(json.dumps(cfg.to_dict(), indent=1))
 
 
+@pytest.mark.slow
 def test_state_of_run_resumes_in_sweep_and_of_sweep_in_run(ray_cluster, redis_factory, tmp_path, monkeypatch,
                                                             capsys) -> None:
     import ray

@@ -1,6 +1,7 @@
 """Shared test settings and fixtures: one torch thread per process (the machine has two cores,
-shared), a private short Ray temp folder for the whole session, the real local Ray cluster of the
-runtime tests, real redis-server processes on free ports, and real Prometheus servers.
+shared), the files with slow tests first, a private short Ray temp folder for the whole session,
+the real local Ray cluster of the runtime tests, real redis-server processes on free ports, and
+real Prometheus servers.
 """
 
 from __future__ import annotations
@@ -30,9 +31,9 @@ def pytest_configure(config: pytest.Config) -> None:
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """The files that hold a test marked ``slow`` run first, in their usual order. scripts/test.sh
-    runs the suite on two pytest-xdist workers, one file at a time each (``--dist loadfile``):
-    started first, the longest end-to-end checks overlap each other and the short tests fill the
-    gaps, instead of one of them running alone at the end."""
+    runs the suite on two pytest-xdist workers, one file at a time each (``--dist loadfile``), so
+    the longest end-to-end checks (and on a fresh machine the compose images' build and Brax's
+    compilation) start at once instead of after the many short files."""
     slow_files = {item.path for item in items if item.get_closest_marker("slow")}
     items.sort(key=lambda item: item.path not in slow_files)  # stable: the order within is kept
 

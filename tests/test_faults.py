@@ -233,7 +233,8 @@ def _wait_for_line(proc: subprocess.Popen, needle: str, timeout: float) -> str:
 
 @pytest.mark.slow
 def test_driver_killed_then_resume_matches_uninterrupted(ray_cluster, baseline, server, tmp_path) -> None:
-    """SIGKILL `forgetful run` (driver, local cluster and all) once round 1 is complete; a first
+    """SIGKILL `forgetful run` (driver, local cluster and all) once round 1 is complete (the driver
+    is stopped on the line, then its processes are inspected, then it is killed); a first
     `forgetful run --resume DIR --redis URL` is stopped by SIGTERM, a second finishes the run with
     the uninterrupted run's figures. Each signal is sent on the run's own progress line of round 2
     (written after state.json saved round 1)."""
@@ -248,6 +249,9 @@ def test_driver_killed_then_resume_matches_uninterrupted(ray_cluster, baseline, 
     state = out / "state.json"
     try:
         _wait_for_line(proc, "round 2/", 240)
+        # Freeze the driver, state.json's one writer, before looking at its processes: under load
+        # the scan below outlasted round 2 once, so the kill found the run complete.
+        os.kill(proc.pid, signal.SIGSTOP)
         dashboards, listening = set(), set()
         for p in _tree(proc.pid):
             try:

@@ -459,7 +459,8 @@ def test_docs_results_seed1_pendulum_rows_match_its_report() -> None:
 
     root = Path(__file__).resolve().parents[1]
     doc = (root / "docs" / "results.md").read_text()
-    section = doc[doc.index("### The Pendulum grid with the seed-1 policy"):doc.index("## The supervised exclusion experiment")]
+    start = doc.index("### The Pendulum grid with the seed-1 policy")
+    section = doc[start:doc.index("\n#", start + 1)]
     table_lines = [line for line in section.splitlines() if line.startswith("|") and not line.startswith("|---")]
     assert len(table_lines) >= 8, table_lines
     folder = root / "docs" / "results" / "paper-pendulum-sac-seed1"
@@ -475,3 +476,36 @@ def test_docs_results_seed1_pendulum_rows_match_its_report() -> None:
         # each line is either the new grid's own, or the seed-0 grid's quoted beside it (marked so)
         assert line in md or line in md_old, line
     assert any(line in md and line not in md_old for line in table_lines)
+
+
+def test_docs_results_mountaincar_policy_seed_rows_match_their_reports() -> None:
+    """docs/results.md's section on the MountainCar grid rerun with other seeds of the shipped
+    policy's training copies its table lines from the reports of those grids' folders (each run of
+    a folder used its one policy, kept in policy-attempts/) or of the seed-0 grid beside them."""
+    from forgetful.experiments.report import report_markdown, seed_split
+    from forgetful.runtime.config import policy_digest
+
+    root = Path(__file__).resolve().parents[1]
+    doc = (root / "docs" / "results.md").read_text()
+    start = doc.index("### The MountainCar grid with more policies")
+    section = doc[start:doc.index("\n#", start + 1)]
+    table_lines = [line for line in section.splitlines() if line.startswith("|") and not line.startswith("|---")]
+    assert len(table_lines) >= 8, table_lines
+    reports = {}
+    for name in ("paper/mountaincar", *(f"paper-mountaincar-ppo-seed{s}" for s in (1, 2))):
+        folder = root / "docs" / "results" / name
+        if not folder.exists():
+            continue
+        es = load_results(folder)
+        digests = {e.policy_digest for e in es}
+        assert len(es) == 80 and len(digests) == 1, (name, len(es), digests)
+        if name != "paper/mountaincar":  # its artifact is kept, and it is not the seed-0 grid's
+            kept = [p.parent for p in (root / "policy-attempts").glob(f"mountaincar-*-{name.rsplit('-', 1)[1]}/manifest.json")]
+            assert [policy_digest(k) for k in kept] == list(digests), (name, kept)
+            assert digests.isdisjoint({e.policy_digest for e in reports["paper/mountaincar"][0]})
+        reports[name] = (es, set(report_markdown(es, seed_split(es), "lstm", f"docs/results/{name}").splitlines()))
+    assert len(reports) >= 2
+    own = set().union(*(md for n, (_, md) in reports.items() if n != "paper/mountaincar"))
+    for line in table_lines:
+        assert any(line in md for _, md in reports.values()), line
+    assert any(line in own for line in table_lines)

@@ -449,6 +449,17 @@ def test_a_retrained_policys_runs_find_their_artifact_by_digest(tmp_path) -> Non
     assert Path(_j_star_table(d)[1]) == kept / "j_star.json"
 
 
+def _results_section_table_lines(root: Path, heading: str) -> list[str]:
+    """The table rows (not the separator lines) of docs/results.md's section under ``heading``, up
+    to the next heading; at least 8 of them."""
+    doc = (root / "docs" / "results.md").read_text()
+    start = doc.index(heading)
+    section = doc[start:doc.index("\n#", start + 1)]
+    table_lines = [line for line in section.splitlines() if line.startswith("|") and not line.startswith("|---")]
+    assert len(table_lines) >= 8, table_lines
+    return table_lines
+
+
 def test_docs_results_seed1_pendulum_rows_match_its_report() -> None:
     """docs/results.md's section on the Pendulum (g, l) grid rerun with the seed-1 policy copies its
     table lines from the report of docs/results/paper-pendulum-sac-seed1/, whose runs all used that
@@ -458,11 +469,7 @@ def test_docs_results_seed1_pendulum_rows_match_its_report() -> None:
     from forgetful.runtime.config import policy_digest
 
     root = Path(__file__).resolve().parents[1]
-    doc = (root / "docs" / "results.md").read_text()
-    start = doc.index("### The Pendulum grid with the seed-1 policy")
-    section = doc[start:doc.index("\n#", start + 1)]
-    table_lines = [line for line in section.splitlines() if line.startswith("|") and not line.startswith("|---")]
-    assert len(table_lines) >= 8, table_lines
+    table_lines = _results_section_table_lines(root, "### The Pendulum grid with the seed-1 policy")
     folder = root / "docs" / "results" / "paper-pendulum-sac-seed1"
     es = load_results(folder)
     # the seed-1 artifact (shipped since 2026-12-19); a later retraining would keep it in policy-attempts/
@@ -486,11 +493,7 @@ def test_docs_results_mountaincar_policy_seed_rows_match_their_reports() -> None
     from forgetful.runtime.config import policy_digest
 
     root = Path(__file__).resolve().parents[1]
-    doc = (root / "docs" / "results.md").read_text()
-    start = doc.index("### The MountainCar grid with more policies")
-    section = doc[start:doc.index("\n#", start + 1)]
-    table_lines = [line for line in section.splitlines() if line.startswith("|") and not line.startswith("|---")]
-    assert len(table_lines) >= 8, table_lines
+    table_lines = _results_section_table_lines(root, "### The MountainCar grid with more policies")
     reports = {}
     for name in ("paper/mountaincar", *(f"paper-mountaincar-ppo-seed{s}" for s in (1, 2))):
         folder = root / "docs" / "results" / name

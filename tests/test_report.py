@@ -496,10 +496,7 @@ def test_docs_results_mountaincar_policy_seed_rows_match_their_reports() -> None
     table_lines = _results_section_table_lines(root, "### The MountainCar grid with more policies")
     reports = {}
     for name in ("paper/mountaincar", *(f"paper-mountaincar-ppo-seed{s}" for s in (1, 2))):
-        folder = root / "docs" / "results" / name
-        if not folder.exists():
-            continue
-        es = load_results(folder)
+        es = load_results(root / "docs" / "results" / name)
         digests = {e.policy_digest for e in es}
         assert len(es) == 80 and len(digests) == 1, (name, len(es), digests)
         if name != "paper/mountaincar":  # its artifact is kept, and it is not the seed-0 grid's
@@ -507,7 +504,6 @@ def test_docs_results_mountaincar_policy_seed_rows_match_their_reports() -> None
             assert [policy_digest(k) for k in kept] == list(digests), (name, kept)
             assert digests.isdisjoint({e.policy_digest for e in reports["paper/mountaincar"][0]})
         reports[name] = (es, set(report_markdown(es, seed_split(es), "lstm", f"docs/results/{name}").splitlines()))
-    assert len(reports) >= 2
     own = set().union(*(md for n, (_, md) in reports.items() if n != "paper/mountaincar"))
     for line in table_lines:
         assert any(line in md for _, md in reports.values()), line

@@ -72,20 +72,22 @@ def sweep_cmd(
 
 
 def report_cmd(
-    folder: Path = typer.Argument(..., help="Folder searched (recursively) for result.json files."),
+    folders: list[Path] = typer.Argument(..., help="Folder(s) searched (recursively) for result.json files; "
+                                                  "several are read as one study (then --out is required)."),
     estimator: str = typer.Option("lstm", help="Estimator of the alpha table and the store-composition plot."),
-    out: Path = typer.Option(None, help="Where tables.md and the plots go (default: FOLDER)."),
+    out: Path = typer.Option(None, help="Where tables.md and the plots go (default: FOLDER; required with several folders)."),
     select_seeds: str = typer.Option(None, "--select-seeds",
                                      help="Seeds the best alpha < 1 is chosen on, e.g. 0,1,2 (default: 0-2 where present)."),
     score_seeds: str = typer.Option(None, "--score-seeds",
                                     help="Seeds the choice is scored on (default: every other seed in the results)."),
 ) -> None:
-    """Paper-style tables (tables.md) and PNG plots from every result.json under FOLDER; deletion's
-    effect is chosen on the selection seeds and scored, with paired bootstrap intervals, on the others."""
+    """Paper-style tables (tables.md) and PNG plots from every result.json under FOLDERS; deletion's
+    effect is chosen on the selection seeds and scored, with paired bootstrap intervals, on the others.
+    Environments run with several policies also get their effects across policies."""
     from .report import build_report, parse_seeds
 
     sel = parse_seeds(select_seeds, "--select-seeds") if select_seeds is not None else None
     sco = parse_seeds(score_seeds, "--score-seeds") if score_seeds is not None else None
-    written = build_report(folder, estimator=estimator, out=out, select_seeds=sel, score_seeds=sco)
+    written = build_report(list(folders), estimator=estimator, out=out, select_seeds=sel, score_seeds=sco)
     for p in written:
         typer.echo(str(p))

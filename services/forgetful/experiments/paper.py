@@ -121,6 +121,14 @@ class Claim:
     label: str
 
 
+def where(cells) -> str:
+    """``N environment(s)`` for the cells pooled, with their number of policies where an environment
+    has several (each policy's cell is then a unit of its own, the policies taken as fixed)."""
+    cells = set(cells)
+    envs = {c[0] for c in cells}
+    return f"{len(envs)} environment(s)" + (f" ({len(cells)} policies)" if len(cells) > len(envs) else "")
+
+
 def _direction(diff: float) -> str:
     return HELPS if diff < 0 else HURTS
 
@@ -145,7 +153,7 @@ def deletion_claims(held: list, voi_ok) -> list[Claim]:
             word = "lowers" if best < one else "raises"
             out.append(Claim(f"deletion (best alpha < 1) {word} the gap of {est} against alpha = 1{suffix}",
                              f"{best:.2f} vs {one:.2f} ({best - one:+.2f})",
-                             f"{iv.text()} over {len(rows)} environment(s)" if d else "no runs",
+                             f"{iv.text()} over {where(r.cell for r in rows)}" if d else "no runs",
                              iv if d else None, claim_label(iv, _direction(best - one)) if d else "no runs"))
     return out
 
@@ -162,12 +170,12 @@ def strategy_claims(diffs: list, voi_ok, metric: str = "gap") -> list[Claim]:
         for est, row in PAPER_STRATEGIES.items():
             for s in ("stale", "uniform"):
                 d = []
-                n_env = 0
+                cells = []
                 for r in diffs:
                     if (r.cell[1] == protocol and r.estimator == est and r.strategy == s
                             and abs(r.alpha - 0.8) < 1e-9 and r.metric == metric and voi_ok(r.cell) and r.pairs):
                         d += [b - a for a, b in r.pairs]
-                        n_env += 1
+                        cells.append(r.cell)
                 diff = row[s] - row["random"]
                 word = "lower" if diff < 0 else "higher"
                 text = f"{s} deletion gives {est} a {word} gap than random (alpha 0.8){suffix}"
@@ -177,7 +185,7 @@ def strategy_claims(diffs: list, voi_ok, metric: str = "gap") -> list[Claim]:
                     continue
                 iv = paired_interval(np.zeros(len(d)), d)
                 out.append(Claim(text, f"{row[s]:.2f} vs {row['random']:.2f} ({diff:+.2f})",
-                                 f"{iv.text()} over {n_env} environment(s)", iv, claim_label(iv, _direction(diff))))
+                                 f"{iv.text()} over {where(cells)}", iv, claim_label(iv, _direction(diff))))
     return out
 
 

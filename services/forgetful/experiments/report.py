@@ -271,6 +271,16 @@ def load_results(folder: str | Path) -> list[Entry]:
     return list(out.values())
 
 
+def load_studies(folders) -> list[Entry]:
+    """The studies of several folders (:func:`load_results` of each) as one: a run found in two of
+    them (the same run id and policy) counts once."""
+    out: dict[tuple[str, str], Entry] = {}
+    for folder in folders:
+        for e in load_results(folder):
+            out.setdefault((e.run_id, e.policy_digest), e)
+    return list(out.values())
+
+
 # -- formatting ---------------------------------------------------------------------------------
 
 def _stats(values) -> tuple[float, float, int] | None:
@@ -600,7 +610,9 @@ def pooled_table(rows: list[HeldOut], keep=lambda cell: True) -> str:
         rs = groups[(proto, est)]
         d = [x for r in rs for x in r.diffs]
         iv = paired_interval(np.zeros(len(d)), d)
-        body.append([proto, est, str(len(rs)), str(len(d)), iv.text(), iv.label])
+        envs = {r.cell[0] for r in rs}
+        n = str(len(envs)) + (f" ({len(rs)} policies)" if len(rs) > len(envs) else "")
+        body.append([proto, est, n, str(len(d)), iv.text(), iv.label])
     return _table(["protocol", "estimator", "environments", "units (environment x scoring seed)",
                    "difference [95% CI]", "verdict"], body)
 
@@ -958,6 +970,9 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
     held = {metric: held_out(entries, split, metric) for metric in METRICS}
     diffs = {metric: strategy_diffs(entries, metric) for metric in METRICS}
     parts += section(entries, split, held["gap"], diffs["gap"], held["norm"], diffs["norm"])
+    from .across import section as across_policies
+
+    parts += across_policies(entries, held, diffs)
     parts += [
         "## Robustness gap per environment, estimator, deletion and alpha",
         main_table(entries),
@@ -1036,23 +1051,30 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
     return "\n\n".join(parts) + "\n"
 
 
-def build_report(folder: str | Path, estimator: str = "lstm", out: str | Path | None = None,
+def build_report(folder, estimator: str = "lstm", out: str | Path | None = None,
                  select_seeds: tuple[int, ...] | None = None, score_seeds: tuple[int, ...] | None = None) -> list[Path]:
-    """Write ``tables.md`` and the plots of every result under ``folder``; returns the paths written.
+    """Write ``tables.md`` and the plots of every result under ``folder`` (a folder, or a list of
+    folders read as one study: then ``out`` is required); returns the paths written.
 
     ``select_seeds`` / ``score_seeds``: the held-out split (default: select on 0-2, score on the
     rest); explicit seeds absent from the results, or overlapping, are a ForgetfulError."""
     from ..estimator.models import ARCHITECTURES
 
+    folders = [Path(f) for f in folder] if isinstance(folder, (list, tuple)) else [Path(folder)]
+    if not folders:
+        raise ForgetfulError("report: no folder given")
+    if len(folders) > 1 and out is None:
+        raise ForgetfulError(f"report: --out is required with several folders ({len(folders)} given: "
+                             f"{', '.join(map(str, folders))})")
     if estimator not in ARCHITECTURES:
         raise ForgetfulError(f"--estimator {estimator!r} is unknown; valid: {', '.join(ARCHITECTURES)}")
-    entries = load_results(folder)
+    entries = load_studies(folders)
     split = seed_split(entries, select_seeds, score_seeds)
-    dest = Path(out) if out is not None else Path(folder)
+    dest = Path(out) if out is not None else folders[0]
     dest.mkdir(parents=True, exist_ok=True)
     written = [dest / "tables.md"]
     tmp = dest / "tables.md.tmp"
-    tmp.write_text(report_markdown(entries, split, estimator, str(Path(folder))))
+    tmp.write_text(report_markdown(entries, split, estimator, ", ".join(map(str, folders))))
     os.replace(tmp, dest / "tables.md")
     plot_gap_vs_alpha(entries, dest / PLOTS[0])
     plot_store_by_origin(entries, estimator, dest / PLOTS[1])

@@ -15,6 +15,10 @@ tables comparable. The resampling generator is seeded, so a report rebuilt from 
 prints the same intervals. With n pairs the percentile interval can never be wider than the range
 of the n differences: at n = 2 it is essentially [min, max] of the two, so "helps" means only that
 both pairs agree in sign; the tables say how many pairs each interval rests on.
+
+Where the same comparison was run with several policies of one environment (the same training
+command with other seeds), :func:`nested_interval` treats the policy as a random factor: a
+two-stage bootstrap that redraws the policies, then the seeds within each drawn policy.
 """
 
 from __future__ import annotations
@@ -97,4 +101,57 @@ def paired_interval(a, b, confidence: float = CONFIDENCE, resamples: int = RESAM
     return Interval(m, float(ci.low), float(ci.high), n)
 
 
-__all__ = ["CONFIDENCE", "HELPS", "HURTS", "Interval", "NO_DIFF", "RESAMPLES", "SEED", "paired_interval", "verdict"]
+def nested_interval(strata, confidence: float = CONFIDENCE, resamples: int = RESAMPLES,
+                    seed: int = SEED) -> Interval:
+    """The mean, over strata, of the mean over each stratum's clusters of the cluster's mean unit
+    value, and its two-stage percentile bootstrap interval.
+
+    ``strata``: a sequence of strata (environments: fixed, never resampled), each a sequence of
+    clusters (the policies trained for it), each a sequence of unit values (one difference per run
+    seed). Each resample draws, in every stratum, as many clusters as it has with replacement, and
+    in each drawn cluster as many units as it has with replacement, so the interval covers the
+    spread between policies as well as between seeds. With k clusters in a stratum the interval
+    spans about the range of their means: a verdict needs every policy to agree. ``n`` of the
+    result counts the clusters; non-finite units are dropped, and empty clusters and strata with
+    it."""
+    groups = []
+    for stratum in strata:
+        cs = [c[np.isfinite(c)] for c in (np.asarray(c, dtype=np.float64).ravel() for c in stratum)]
+        cs = [c for c in cs if c.size]
+        if cs:
+            groups.append(cs)
+    n = sum(len(g) for g in groups)
+    if n == 0:
+        return Interval(float("nan"), float("nan"), float("nan"), 0)
+    m = float(np.mean([np.mean([c.mean() for c in g]) for g in groups]))
+    if n < 2:
+        return Interval(m, float("nan"), float("nan"), n)
+    rng = np.random.default_rng(seed)
+    cols = np.arange(resamples)
+    total = np.zeros(resamples)
+    for g in groups:
+        k = len(g)
+        picks = rng.integers(0, k, size=(resamples, k))
+        acc = np.zeros(resamples)
+        for p in range(k):  # the p-th drawn cluster: each cluster's own redrawn units, then the pick
+            means = np.stack([c[rng.integers(0, c.size, size=(resamples, c.size))].mean(axis=1) for c in g])
+            acc += means[picks[:, p], cols]
+        total += acc / k
+    total /= len(groups)
+    tail = 100 * (1 - confidence) / 2
+    low, high = np.percentile(total, [tail, 100 - tail])
+    return Interval(m, float(low), float(high), n)
+
+
+__all__ = [
+    "CONFIDENCE",
+    "HELPS",
+    "HURTS",
+    "NO_DIFF",
+    "RESAMPLES",
+    "SEED",
+    "Interval",
+    "nested_interval",
+    "paired_interval",
+    "verdict",
+]

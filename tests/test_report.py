@@ -508,3 +508,30 @@ def test_docs_results_mountaincar_policy_seed_rows_match_their_reports() -> None
     for line in table_lines:
         assert any(line in md for _, md in reports.values()), line
     assert any(line in own for line in table_lines)
+
+
+ACROSS_POLICIES_FOLDERS = ("paper/pendulum", "paper-pendulum-sac-seed1", "paper/mountaincar",
+                           "paper-mountaincar-ppo-seed1", "paper-mountaincar-ppo-seed2", "paper/lunarlander",
+                           "paper/acrobot")
+
+
+def test_docs_results_across_policies_rows_match_the_report() -> None:
+    """docs/results/across-policies/tables.md is the report of the seven paper-scale grids read as one
+    study (the command docs/results.md gives), and that section's table lines are its lines."""
+    from forgetful.experiments.report import load_studies, report_markdown, seed_split
+
+    root = Path(__file__).resolve().parents[1]
+    table_lines = _results_section_table_lines(root, "### Across policies: the claims with the policy's seed redrawn")
+    es = load_studies([root / "docs" / "results" / f for f in ACROSS_POLICIES_FOLDERS])
+    assert len(es) == 240 + 240 + 80 * 3 + 200 + 80
+    by_env: dict[str, set[str]] = {}
+    for e in es:
+        by_env.setdefault(e.env, set()).add(e.policy_digest)
+    assert {k: len(v) for k, v in by_env.items()} == {"pendulum": 2, "mountaincar": 3, "lunarlander": 1, "acrobot": 1}
+    title = ", ".join(f"docs/results/{f}" for f in ACROSS_POLICIES_FOLDERS)
+    md = report_markdown(es, seed_split(es), "lstm", title)
+    assert md == (root / "docs" / "results" / "across-policies" / "tables.md").read_text()
+    across = md[md.index("\n## Across policies"):md.index("\n## Robustness gap per")].splitlines()
+    for line in table_lines:
+        assert line in across, line
+    assert any("over 2 environment(s), 5 policies" in line for line in table_lines)

@@ -141,6 +141,9 @@ def section(entries, held: dict, diffs: dict) -> list[str]:
             "The interval is a two-stage percentile bootstrap (9,999 resamples, seed 0): environments fixed, "
             "their policies redrawn with replacement, then each drawn policy's seeds. With two or three "
             "policies it spans about the range of their means, so a verdict needs every policy to agree. "
+            "It draws only from the policies trained here: with so few, it understates how far another "
+            "policy could land (a bootstrap over k units keeps (k - 1) / k of their variance), so a verdict "
+            "says that these policies agree, not that every policy would. "
             "An environment enters with at least two policies that pass the other pooled claims' gates "
             "(the policy uses the context; in the paper's gap, J* stays away from 0).")
     parts = ["## Across policies", head]

@@ -13,7 +13,9 @@ the same environment, training protocol and policy, paired by seed, and their ve
 a paired bootstrap interval (:mod:`.stats`), never from the sign of a mean. The best alpha < 1 is
 chosen on the selection seeds and scored on the other seeds only (held-out selection), so the
 choice never sees the runs it is scored on. Files written before training protocols existed
-(no ``config.train_protocol``) count as ``early-stopping``.
+(no ``config.train_protocol``) count as ``early-stopping``. Several folders can be read as one study
+(:func:`load_studies`); where an environment's runs there used several policies, :mod:`.across`
+also states each effect as the mean over those policies of the differences made within each.
 
 Two gaps are shown side by side: the paper's (``(J* - J_pi) / |J*|``, max over a set's contexts)
 and the normalised gap (``(J* - J_pi) / (J* - J_random)``, the shortfall as a share of what the

@@ -510,28 +510,39 @@ def test_docs_results_mountaincar_policy_seed_rows_match_their_reports() -> None
     assert any(line in own for line in table_lines)
 
 
-ACROSS_POLICIES_FOLDERS = ("paper/pendulum", "paper-pendulum-sac-seed1", "paper/mountaincar",
-                           "paper-mountaincar-ppo-seed1", "paper-mountaincar-ppo-seed2", "paper/lunarlander",
-                           "paper/acrobot")
+ACROSS_POLICIES_FOLDERS = ("paper/pendulum", "paper-pendulum-sac-seed1", "paper-pendulum-sac-seed2",
+                           "paper/mountaincar", "paper-mountaincar-ppo-seed1", "paper-mountaincar-ppo-seed2",
+                           "paper/lunarlander", "paper/acrobot")
 
 
 def test_docs_results_across_policies_rows_match_the_report() -> None:
-    """docs/results/across-policies/tables.md is the report of the seven paper-scale grids read as one
-    study (the command docs/results.md gives), and that section's table lines are its lines."""
+    """docs/results/across-policies/tables.md is the report of the eight paper-scale grids read as one
+    study (the command docs/results.md gives), and that section's table lines are its lines. Each
+    grid's runs used one policy, a shipped artifact or one kept in policy-attempts/."""
     from forgetful.experiments.report import load_studies, report_markdown, seed_split
+    from forgetful.policy.shipped import shipped_policy_dir
+    from forgetful.runtime.config import policy_digest
 
     root = Path(__file__).resolve().parents[1]
     table_lines = _results_section_table_lines(root, "### Across policies: the claims with the policy's seed redrawn")
+    kept = {policy_digest(p.parent) for p in (root / "policy-attempts").glob("*/manifest.json")}
+    kept |= {policy_digest(shipped_policy_dir(env, feats)) for env, feats in
+             (("pendulum", "g,l"), ("mountaincar", "gravity,force"), ("lunarlander", "GRAVITY_X,GRAVITY_Y"),
+              ("acrobot", "LINK_MASS_1,LINK_LENGTH_1"))}
+    for f in ACROSS_POLICIES_FOLDERS:
+        if not f.startswith("paper/"):  # the seed-0 grids' policies may have been replaced since
+            digests = {e.policy_digest for e in load_results(root / "docs" / "results" / f)}
+            assert len(digests) == 1 and digests <= kept, (f, digests)
     es = load_studies([root / "docs" / "results" / f for f in ACROSS_POLICIES_FOLDERS])
-    assert len(es) == 240 + 240 + 80 * 3 + 200 + 80
+    assert len(es) == 240 * 3 + 80 * 3 + 200 + 80
     by_env: dict[str, set[str]] = {}
     for e in es:
         by_env.setdefault(e.env, set()).add(e.policy_digest)
-    assert {k: len(v) for k, v in by_env.items()} == {"pendulum": 2, "mountaincar": 3, "lunarlander": 1, "acrobot": 1}
+    assert {k: len(v) for k, v in by_env.items()} == {"pendulum": 3, "mountaincar": 3, "lunarlander": 1, "acrobot": 1}
     title = ", ".join(f"docs/results/{f}" for f in ACROSS_POLICIES_FOLDERS)
     md = report_markdown(es, seed_split(es), "lstm", title)
     assert md == (root / "docs" / "results" / "across-policies" / "tables.md").read_text()
     across = md[md.index("\n## Across policies"):md.index("\n## Robustness gap per")].splitlines()
     for line in table_lines:
         assert line in across, line
-    assert any("over 2 environment(s), 5 policies" in line for line in table_lines)
+    assert any("over 2 environment(s), 6 policies" in line for line in table_lines)

@@ -33,24 +33,26 @@ def _rank(est: str) -> int:
     return ESTIMATOR_ORDER.index(est) if est in ESTIMATOR_ORDER else len(ESTIMATOR_ORDER)
 
 
-def _deletion_groups(held: list, keep) -> dict:
-    """(protocol, estimator) -> environment -> [(policy digest, chosen alpha, differences per
-    scoring seed)], only environments with at least :data:`MIN_POLICIES` such policies."""
+def _groups(items) -> dict:
+    """``(cell, estimator, alpha, differences)`` items -> (protocol, estimator) -> environment ->
+    [(policy digest, alpha, differences)], only environments with at least :data:`MIN_POLICIES`."""
     out: dict = defaultdict(lambda: defaultdict(list))
-    for r in held:
-        if r.alpha is not None and r.diffs and keep(r.cell):
-            out[(r.cell[1], r.estimator)][r.cell[0]].append((r.cell[2], r.alpha, r.diffs))
+    for cell, est, alpha, d in items:
+        out[(cell[1], est)][cell[0]].append((cell[2], alpha, d))
     return {k: {env: sorted(ps) for env, ps in v.items() if len(ps) >= MIN_POLICIES} for k, v in out.items()}
+
+
+def _deletion_groups(held: list, keep) -> dict:
+    """Held-out rows: the alpha chosen on the selection seeds, the differences per scoring seed."""
+    return _groups((r.cell, r.estimator, r.alpha, r.diffs) for r in held
+                   if r.alpha is not None and r.diffs and keep(r.cell))
 
 
 def _strategy_groups(diffs: list, keep, metric: str, strategy: str, alpha: float = 0.8) -> dict:
-    """The same for a strategy against random at ``alpha``: differences (strategy - random) per seed."""
-    out: dict = defaultdict(lambda: defaultdict(list))
-    for r in diffs:
-        if (r.strategy == strategy and abs(r.alpha - alpha) < 1e-9 and r.metric == metric and r.pairs
-                and keep(r.cell)):
-            out[(r.cell[1], r.estimator)][r.cell[0]].append((r.cell[2], r.alpha, tuple(b - a for a, b in r.pairs)))
-    return {k: {env: sorted(ps) for env, ps in v.items() if len(ps) >= MIN_POLICIES} for k, v in out.items()}
+    """A strategy against random at ``alpha``: differences (strategy - random) per seed."""
+    return _groups((r.cell, r.estimator, r.alpha, tuple(b - a for a, b in r.pairs)) for r in diffs
+                   if r.strategy == strategy and abs(r.alpha - alpha) < 1e-9 and r.metric == metric
+                   and r.pairs and keep(r.cell))
 
 
 def _interval(envs: dict) -> Interval:
@@ -126,13 +128,15 @@ def several_policies(entries) -> list[str]:
     return sorted({env for (env, _), ds in seen.items() if len(ds) >= MIN_POLICIES})
 
 
-def section(entries, held: dict, diffs: dict) -> list[str]:
+def section(entries, held: dict, diffs: dict, vois: dict | None = None) -> list[str]:
     """The report's "across policies" part as Markdown blocks, or nothing where no environment's
-    runs used several policies. ``held`` / ``diffs``: metric -> held-out rows / strategy differences."""
+    runs used several policies. ``held`` / ``diffs``: metric -> held-out rows / strategy differences;
+    ``vois``: :func:`.paper.cell_value_of_information` of ``entries`` where the caller has it."""
     envs = several_policies(entries)
     if not envs:
         return []
-    vois = cell_value_of_information(entries)
+    if vois is None:
+        vois = cell_value_of_information(entries)
     head = ("Every other table compares runs of one policy: its intervals cover the estimators' seeds "
             f"for that policy. These environments were run with several policies: {', '.join(envs)}. "
             "Here each effect is the mean over an environment's policies of that policy's own difference "

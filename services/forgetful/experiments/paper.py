@@ -124,9 +124,10 @@ class Claim:
 def where(cells) -> str:
     """``N environment(s)`` for the cells pooled, with their number of policies where an environment
     has several (each policy's cell is then a unit of its own, the policies taken as fixed)."""
+    from .report import policies_note
+
     cells = set(cells)
-    envs = {c[0] for c in cells}
-    return f"{len(envs)} environment(s)" + (f" ({len(cells)} policies)" if len(cells) > len(envs) else "")
+    return f"{len({c[0] for c in cells})} environment(s)" + policies_note(cells)
 
 
 def _direction(diff: float) -> str:

@@ -495,6 +495,12 @@ def seed_split(entries: list[Entry], select: tuple[int, ...] | None = None,
 
 # -- comparisons --------------------------------------------------------------------------------
 
+def policies_note(cells) -> str:
+    """`` (K policies)`` where the cells pooled hold more policies than environments, else ``""``."""
+    cells = set(cells)
+    return f" ({len(cells)} policies)" if len(cells) > len({c[0] for c in cells}) else ""
+
+
 def _cell_label(cell: tuple[str, str, str]) -> str:
     env, _, digest = cell
     return env + (f" · policy {digest[:8]}" if digest else "")
@@ -612,8 +618,7 @@ def pooled_table(rows: list[HeldOut], keep=lambda cell: True) -> str:
         rs = groups[(proto, est)]
         d = [x for r in rs for x in r.diffs]
         iv = paired_interval(np.zeros(len(d)), d)
-        envs = {r.cell[0] for r in rs}
-        n = str(len(envs)) + (f" ({len(rs)} policies)" if len(rs) > len(envs) else "")
+        n = str(len({r.cell[0] for r in rs})) + policies_note(r.cell for r in rs)
         body.append([proto, est, n, str(len(d)), iv.text(), iv.label])
     return _table(["protocol", "estimator", "environments", "units (environment x scoring seed)",
                    "difference [95% CI]", "verdict"], body)
@@ -973,8 +978,10 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
     diffs = {metric: strategy_diffs(entries, metric) for metric in METRICS}
     parts += section(entries, split, held["gap"], diffs["gap"], held["norm"], diffs["norm"])
     from .across import section as across_policies
+    from .paper import PAPER_GAP_MIN_ABS_J_STAR, cell_value_of_information, context_blind_envs, near_zero_envs, pooled_in
 
-    parts += across_policies(entries, held, diffs)
+    vois = cell_value_of_information(entries)
+    parts += across_policies(entries, held, diffs, vois)
     parts += [
         "## Robustness gap per environment, estimator, deletion and alpha",
         main_table(entries),
@@ -997,9 +1004,6 @@ def report_markdown(entries: list[Entry], split: SeedSplit, estimator: str = "ls
                  "for all but consistent effects.")
     if not split.ok:
         head += " " + split.note + "."
-    from .paper import PAPER_GAP_MIN_ABS_J_STAR, cell_value_of_information, context_blind_envs, near_zero_envs, pooled_in
-
-    vois = cell_value_of_information(entries)
     apart, near_zero = context_blind_envs(vois), near_zero_envs(vois)
     pool_note = ("Unit resampled: an (environment, scoring seed) difference, each environment's alpha "
                  "chosen on its own selection seeds. Environments differ in scale (the paper's gap on "

@@ -512,11 +512,12 @@ def test_docs_results_mountaincar_policy_seed_rows_match_their_reports() -> None
 
 ACROSS_POLICIES_FOLDERS = ("paper/pendulum", "paper-pendulum-sac-seed1", "paper-pendulum-sac-seed2",
                            "paper/mountaincar", "paper-mountaincar-ppo-seed1", "paper-mountaincar-ppo-seed2",
-                           "paper/lunarlander", "paper-lunarlander-ppo-seed1", "paper/acrobot")
+                           "paper/lunarlander", "paper-lunarlander-ppo-seed1", "paper-lunarlander-ppo-seed2",
+                           "paper/acrobot")
 
 
 def test_docs_results_across_policies_rows_match_the_report() -> None:
-    """docs/results/across-policies/tables.md is the report of the nine paper-scale grids read as one
+    """docs/results/across-policies/tables.md is the report of the ten paper-scale grids read as one
     study (the command docs/results.md gives), and that section's table lines are its lines. Each
     grid's runs used one policy, a shipped artifact or one kept in policy-attempts/."""
     from forgetful.experiments.report import load_studies, report_markdown, seed_split
@@ -534,11 +535,11 @@ def test_docs_results_across_policies_rows_match_the_report() -> None:
             digests = {e.policy_digest for e in load_results(root / "docs" / "results" / f)}
             assert len(digests) == 1 and digests <= kept, (f, digests)
     es = load_studies([root / "docs" / "results" / f for f in ACROSS_POLICIES_FOLDERS])
-    assert len(es) == 240 * 3 + 80 * 3 + 200 + 80 + 80
+    assert len(es) == 240 * 3 + 80 * 3 + 200 + 80 * 2 + 80
     by_env: dict[str, set[str]] = {}
     for e in es:
         by_env.setdefault(e.env, set()).add(e.policy_digest)
-    assert {k: len(v) for k, v in by_env.items()} == {"pendulum": 3, "mountaincar": 3, "lunarlander": 2, "acrobot": 1}
+    assert {k: len(v) for k, v in by_env.items()} == {"pendulum": 3, "mountaincar": 3, "lunarlander": 3, "acrobot": 1}
     title = ", ".join(f"docs/results/{f}" for f in ACROSS_POLICIES_FOLDERS)
     md = report_markdown(es, seed_split(es), "lstm", title)
     assert md == (root / "docs" / "results" / "across-policies" / "tables.md").read_text()
@@ -546,4 +547,4 @@ def test_docs_results_across_policies_rows_match_the_report() -> None:
     for line in table_lines:
         assert line in across, line
     assert any("over 2 environment(s), 6 policies" in line for line in table_lines)  # paper's gap
-    assert any("over 3 environment(s), 8 policies" in line for line in table_lines)  # normalised gap
+    assert any("over 3 environment(s), 9 policies" in line for line in table_lines)  # normalised gap

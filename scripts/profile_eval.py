@@ -9,7 +9,10 @@ context, waves of up to 1,000 episodes) with the environment's shipped policy an
 estimator (its weights change how long episodes last, not what a step costs), on the first of
 the evaluation sets' contexts (``sample_eval``). Each piece is timed by wrapping its method
 with a clock; the wrappers add about 1 us per call. Prints seconds and shares per piece.
-gymnasium environments only (Pendulum's NumPy batch is not stepped one copy at a time).
+gymnasium environments only. Where ``make_vec`` steps the environment as one NumPy batch
+(Pendulum, Acrobot, MountainCar), the same evaluation runs twice in the call, with the batch and
+with gymnasium's own copies, and the script prints the ratio of their times and whether the two
+gave the same returns to the bit.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from forgetful.envs.sampling import sample_eval  # noqa: E402
 from forgetful.errors import ForgetfulError  # noqa: E402
 from forgetful.estimator import online  # noqa: E402
 from forgetful.estimator.models import build  # noqa: E402
-from forgetful.evaluate.returns import evaluate_returns  # noqa: E402
+from forgetful.evaluate import returns  # noqa: E402
 from forgetful.policy.shipped import shipped_policies  # noqa: E402
 from forgetful.policy.universal import UniversalPolicy  # noqa: E402
 from forgetful.rollout.worker import estimator_identity  # noqa: E402
@@ -38,8 +41,12 @@ from forgetful.runtime.config import RunConfig  # noqa: E402
 
 
 def main(env: str = "lunarlander", arch: str = "lstm", contexts: int = 100) -> None:
+    """Profile the evaluation; where ``make_vec`` gives a NumPy batch, profile it beside
+    gymnasium's own copies in the same call and print the ratio and whether the returns agree."""
     torch.set_num_threads(1)
     spec = get_spec(env)
+    if spec.backend != "gymnasium":
+        raise ForgetfulError(f"{spec.name!r} is not a gymnasium environment")
     # the environment's shipped policy with the most features (pendulum: g and l, as in the paper)
     folders = [d for e, _, d in shipped_policies() if e == spec.name]
     if not folders:
@@ -48,6 +55,22 @@ def main(env: str = "lunarlander", arch: str = "lstm", contexts: int = 100) -> N
     policy = UniversalPolicy.load(folder)
     feats = tuple(policy.features)
     ctx = sample_eval(spec.name, feats, contexts).values
+    probe = make_vec(env, [{f: spec.feature(f).default for f in feats}])
+    batched = not steps_one_by_one(probe)
+    probe.close()
+    runs = [("the NumPy batch", False), ("gymnasium's copies", True)] if batched else [("gymnasium's copies", False)]
+    results = {}
+    for label, gymnasium_copies in runs:
+        total, j = _profile(env, arch, policy, feats, ctx, gymnasium_copies, label)
+        results[label] = (total, j)
+    if batched:
+        (tb, jb), (tg, jg) = results["the NumPy batch"], results["gymnasium's copies"]
+        print(f"{env} {arch}: the NumPy batch takes {tb:.2f} s, gymnasium's copies {tg:.2f} s: "
+              f"{tg / tb:.2f}x; returns identical: {bool(np.array_equal(jb, jg))}")
+
+
+def _profile(env, arch, policy, feats, ctx, gymnasium_copies: bool, label: str):
+    spec = get_spec(env)
     clock, calls = collections.Counter(), collections.Counter()
 
     def timed(name, f):
@@ -60,34 +83,50 @@ def main(env: str = "lunarlander", arch: str = "lstm", contexts: int = 100) -> N
                 calls[name] += 1
         return g
 
-    probe = make_vec(env, [{f: spec.feature(f).default for f in feats}])
-    if not steps_one_by_one(probe):
-        probe.close()
-        raise ForgetfulError(f"{spec.name!r} is stepped as one batch, not one gymnasium copy at a time")
-    raw_env = type(probe.envs[0].unwrapped)
+    saved = []
+
+    def patch(owner, attr, name):
+        saved.append((owner, attr, getattr(owner, attr)))
+        setattr(owner, attr, timed(name, getattr(owner, attr)))
+
+    probe = make_vec(env, [{f: spec.feature(f).default for f in feats}], numpy_batch=not gymnasium_copies)
+    stepwise = steps_one_by_one(probe)
+    stepped = type(probe.envs[0].unwrapped) if stepwise else type(probe)
     probe.close()
-    raw_env.step = timed(f"environment ({raw_env.__name__}.step)", raw_env.step)
+    env_key = f"environment ({stepped.__name__}.step)"
+    patch(stepped, "step", env_key)
     if spec.name == "lunarlander":  # the physics engine's share of the environment's step
         import Box2D
 
-        Box2D.b2World.Step = timed("  of which Box2D's b2World.Step", Box2D.b2World.Step)
+        patch(Box2D.b2World, "Step", "  of which Box2D's b2World.Step")
     prov = online.EstimatorProvider
-    prov.estimate = timed("estimator (estimate)", prov.estimate)
-    prov.observe = timed("estimator (observe)", prov.observe)
-    type(policy).act = timed("policy (act)", type(policy).act)
+    patch(prov, "estimate", "estimator (estimate)")
+    patch(prov, "observe", "estimator (observe)")
+    patch(type(policy), "act", "policy (act)")
+    patch(returns, "make_vec", "making the environments")
+    if gymnasium_copies:
+        unpatched = saved[-1][2]
+        returns.make_vec = timed("making the environments",
+                                 lambda *a, **k: unpatched(*a, **{**k, "numpy_batch": False}))
     ident = estimator_identity("profile", env, feats, arch, RunConfig().history, policy)  # a run's default window
     torch.manual_seed(0)
     model = build(ident.spec)
-    t0 = time.perf_counter()
-    evaluate_returns(policy, ctx, lambda c: prov(model, ident.layout, len(c)), 10, 0)
-    total = time.perf_counter() - t0
-    steps = calls[f"environment ({raw_env.__name__}.step)"]
-    print(f"{env} {arch}: {contexts} contexts x 10 episodes, {steps} environment steps, "
-          f"{calls['estimator (estimate)']} loop iterations, {total:.2f} s ({total / max(steps, 1) * 1e6:.1f} us a step)")
+    try:
+        t0 = time.perf_counter()
+        j = returns.evaluate_returns(policy, ctx, lambda c: prov(model, ident.layout, len(c)), 10, 0)
+        total = time.perf_counter() - t0
+    finally:
+        for owner, attr, f in reversed(saved):
+            setattr(owner, attr, f)
+    loops = calls["estimator (estimate)"]
+    what = (f"{calls[env_key]} environment steps ({total / max(calls[env_key], 1) * 1e6:.1f} us a step)" if stepwise
+            else f"{calls[env_key]} batch steps")
+    print(f"{env} {arch}, {label}: {len(ctx)} contexts x 10 episodes, {what}, {loops} loop iterations, {total:.2f} s")
     for name, s in clock.most_common():
         print(f"  {name}: {s:.2f} s ({s / total:.0%})")
     rest = total - sum(v for k, v in clock.items() if not k.startswith(" "))  # nested pieces counted once
     print(f"  the rest (gymnasium's wrappers, the loop's bookkeeping): {rest:.2f} s ({rest / total:.0%})")
+    return total, j
 
 
 if __name__ == "__main__":

@@ -111,24 +111,31 @@ def test_bench_all_is_every_part_in_order() -> None:
 
 def test_profile_eval_script_accounts_for_the_whole_evaluation() -> None:
     """scripts/profile_eval.py (docs/benchmarks.md, "What bounds the evaluation"): the top-level
-    pieces and the rest add up to the evaluation's time, every piece is non-negative, and an
-    environment it cannot profile gets one line naming it."""
+    pieces and the rest add up to the evaluation's time, every piece is non-negative; where the
+    environment is a NumPy batch, gymnasium's copies are profiled beside it and the two give the
+    same returns; an environment it cannot profile gets one line naming it."""
     import re
     from pathlib import Path
 
     script = Path(__file__).resolve().parents[1] / "scripts" / "profile_eval.py"
     out = subprocess.run([sys.executable, str(script), "mountaincar", "mlp-narrow", "3"], capture_output=True,
                          text=True, check=True, timeout=120).stdout
-    head = re.match(r"mountaincar mlp-narrow: 3 contexts x 10 episodes, (\d+) environment steps, (\d+) loop "
-                    r"iterations, ([\d.]+) s", out)
-    assert head is not None, out
-    assert int(head.group(1)) >= 30 and int(head.group(2)) >= 1
-    pieces = re.findall(r"^  (\S[^:]*): (-?[\d.]+) s \((-?\d+)%\)$", out, re.M)
-    names = [n for n, _, _ in pieces]
-    assert {"environment (MountainCarEnv.step)", "estimator (estimate)", "policy (act)"} <= set(names)
-    assert names[-1].startswith("the rest")
-    assert all(float(s) >= 0 for _, s, _ in pieces)
-    assert sum(float(s) for _, s, _ in pieces) == pytest.approx(float(head.group(3)), abs=0.02 * len(pieces))
-    bad = subprocess.run([sys.executable, str(script), "pendulum", "lstm", "3"], capture_output=True, text=True,
+    blocks = re.split(r"^(?=mountaincar mlp-narrow, )", out, flags=re.M)[1:]
+    assert len(blocks) == 2, out
+    for block, (label, stepped, unit) in zip(blocks, [("the NumPy batch", "MountainCarVectorEnv", "batch steps"),
+                                                      ("gymnasium's copies", "MountainCarEnv", "environment steps")]):
+        head = re.match(rf"mountaincar mlp-narrow, {label}: 3 contexts x 10 episodes, (\d+) {unit}[^,]*, (\d+) loop "
+                        r"iterations, ([\d.]+) s", block)
+        assert head is not None, block
+        assert int(head.group(1)) >= (30 if unit == "environment steps" else 1) and int(head.group(2)) >= 1
+        pieces = re.findall(r"^  (\S[^:]*): (-?[\d.]+) s \((-?\d+)%\)$", block, re.M)
+        names = [n for n, _, _ in pieces]
+        assert {f"environment ({stepped}.step)", "estimator (estimate)", "policy (act)"} <= set(names)
+        assert names[-1].startswith("the rest")
+        assert all(float(s) >= 0 for _, s, _ in pieces)
+        assert sum(float(s) for _, s, _ in pieces) == pytest.approx(float(head.group(3)), abs=0.02 * len(pieces))
+    assert re.search(r"^mountaincar mlp-narrow: the NumPy batch takes [\d.]+ s, gymnasium's copies [\d.]+ s: "
+                     r"[\d.]+x; returns identical: True$", out, re.M), out
+    bad = subprocess.run([sys.executable, str(script), "brax-ant", "lstm", "3"], capture_output=True, text=True,
                          timeout=120)
-    assert bad.returncode == 1 and "'pendulum'" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    assert bad.returncode == 1 and "'brax-ant'" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 from typing import Any, Mapping, Sequence
 
 import gymnasium as gym
@@ -73,6 +74,14 @@ def make(name: str, context: Mapping[str, float] | None = None, seed: int | None
     return env
 
 
+#: environments stepped as one NumPy batch by :func:`make_vec`: name -> module.class (imported on use)
+NUMPY_BATCHES: dict[str, str] = {
+    "pendulum": ".pendulum_np.PendulumVectorEnv",
+    "acrobot": ".acrobot_np.AcrobotVectorEnv",
+    "mountaincar": ".mountaincar_np.MountainCarVectorEnv",
+}
+
+
 def make_vec(name: str, contexts: Sequence[Mapping[str, float] | None], seed: int | None = None,
              autoreset_mode: gym.vector.AutoresetMode = gym.vector.AutoresetMode.DISABLED,
              **kwargs: Any) -> gym.vector.VectorEnv:
@@ -81,11 +90,11 @@ def make_vec(name: str, contexts: Sequence[Mapping[str, float] | None], seed: in
     gymnasium environments become a ``SyncVectorEnv`` (autoreset disabled by default: the caller
     resets finished copies with ``options={"reset_mask": mask}`` and may give each a new context
     first with :func:`set_contexts`); Brax environments become one vmapped batch with a per-copy
-    system (:class:`~forgetful.envs.brax_env.BraxVectorEnv`). Pendulum becomes one NumPy batch
-    (:class:`~forgetful.envs.pendulum_np.PendulumVectorEnv`, gymnasium's dynamics bit for bit)
-    unless ``numpy_pendulum=False`` asks for gymnasium's own copies.
+    system (:class:`~forgetful.envs.brax_env.BraxVectorEnv`). Pendulum, Acrobot and MountainCar
+    become one NumPy batch (:data:`NUMPY_BATCHES`, gymnasium's dynamics bit for bit) unless
+    ``numpy_batch=False`` asks for gymnasium's own copies.
     """
-    numpy_pendulum = bool(kwargs.pop("numpy_pendulum", True))
+    numpy_batch = bool(kwargs.pop("numpy_batch", True))
     spec = get_spec(name)
     ctxs = [spec.full_context(c) for c in contexts]
     if not ctxs:
@@ -94,10 +103,11 @@ def make_vec(name: str, contexts: Sequence[Mapping[str, float] | None], seed: in
         from .brax_env import BraxVectorEnv
 
         venv: gym.vector.VectorEnv = BraxVectorEnv(spec, ctxs, **kwargs)
-    elif spec.name == "pendulum" and numpy_pendulum and not kwargs and autoreset_mode == gym.vector.AutoresetMode.DISABLED:
-        from .pendulum_np import PendulumVectorEnv
-
-        venv = PendulumVectorEnv(spec, ctxs)
+    elif (spec.name in NUMPY_BATCHES and numpy_batch and not kwargs and not spec.make_kwargs
+          and autoreset_mode == gym.vector.AutoresetMode.DISABLED):
+        module, cls = NUMPY_BATCHES[spec.name].rsplit(".", 1)
+        batch = getattr(importlib.import_module(module, __package__), cls)
+        venv = batch(spec, ctxs, max_episode_steps=int(gym.spec(spec.env_id).max_episode_steps))
     else:
         fns = [(lambda c=c: ContextualEnv(gym.make(spec.env_id, **{**spec.make_kwargs, **kwargs}),
                                           spec, c)) for c in ctxs]
@@ -130,13 +140,14 @@ def context_array(spec: EnvSpec, features: Sequence[str], contexts: Sequence[Map
 
 def steps_one_by_one(venv: gym.vector.VectorEnv) -> bool:
     """True for a ``SyncVectorEnv`` (copies stepped one by one, so idle copies can be skipped);
-    False for a batch stepped whole in one call (Brax, the NumPy Pendulum)."""
+    False for a batch stepped whole in one call (Brax, the NumPy batches)."""
     return hasattr(venv, "envs")
 
 
 def seeds_per_copy(venv: gym.vector.VectorEnv) -> bool:
     """True when ``reset(seed=[...])`` takes one seed per copy (so an episode's start depends only
-    on its own seed); the Brax batch draws its copies' keys from one seed instead."""
+    on its own seed; SyncVectorEnv, the NumPy batches); the Brax batch draws its copies' keys from
+    one seed instead."""
     return steps_one_by_one(venv) or bool(getattr(venv, "per_copy_seeds", False))
 
 

@@ -91,7 +91,7 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
     Work is cut into waves of ``batch`` (context, episode) slots. In each wave every slot starts a
     fresh episode (the provider's ``reset`` is called once, for all slots of the wave) and runs to
     termination or truncation; a slot that finished is no longer stepped (or, in a batch that is
-    stepped whole - Brax, the NumPy Pendulum - its results are ignored): the provider still sees
+    stepped whole - Brax, a NumPy batch - its results are ignored): the provider still sees
     its last observation, and action 0, until the wave ends. ``provider_factory`` receives the
     wave's raw contexts (N, F), N <= batch, and returns the provider for that wave.
     ``max_steps`` (optional) cuts every episode after that many steps (for quick checks).
@@ -126,7 +126,7 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
     else:
         venv = make_vec(policy.env, first)
     stepwise = steps_one_by_one(venv)  # SyncVectorEnv: step the active copies one by one
-    per_copy = seeds_per_copy(venv)  # reset seeds per slot (SyncVectorEnv, the NumPy Pendulum)
+    per_copy = seeds_per_copy(venv)  # reset seeds per slot (SyncVectorEnv, the NumPy batches)
     fixed_shape = spec.backend == "brax"  # a jitted policy: keep the batch shape fixed (no recompiles)
     try:
         for w0 in range(0, len(jobs), n):

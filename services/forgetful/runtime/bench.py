@@ -98,11 +98,11 @@ def _setup_run(env: str, features: tuple[str, ...], arch: str, pdir: Path, url: 
 
 def _raw_venv(env: str, num_envs: int, seed: int = 0, gymnasium_copies: bool = False):
     """The vectorised layout the workers use, reset; ``gymnasium_copies`` asks for gymnasium's own
-    copies in a ``SyncVectorEnv`` where ``make_vec`` would give a NumPy batch (Pendulum): the layout
-    the reference steps, for comparison."""
+    copies in a ``SyncVectorEnv`` where ``make_vec`` would give a NumPy batch (Pendulum, Acrobot,
+    MountainCar): the layout the reference steps, for comparison."""
     from ..envs import make_vec
 
-    kw = {"numpy_pendulum": False} if gymnasium_copies and env == "pendulum" else {}
+    kw = {"numpy_batch": False} if gymnasium_copies else {}
     venv = make_vec(env, [None] * num_envs, seed=seed, **kw)
     venv.action_space.seed(seed)
     venv.reset(seed=seed)

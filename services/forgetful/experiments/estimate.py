@@ -5,9 +5,9 @@ of the real code are timed in this process, without Redis or Ray (a detached rol
 
 - acting: steps per second of K(phi(history)) over ``envs_per_actor`` copies (collection with the
   estimator in the loop, ``store=False``), and the mean episode length it met;
-- training: seconds per gradient step of the run's protocol on those trajectories (a short
-  ``train_round`` after one that compiles it: a run's learner loads compiled loops from the disk
-  cache, estimator/fused.py), and the windows per second of scoring the store (deployment loss and loss by
+- training: seconds per gradient step of the run's protocol on those trajectories (the faster of
+  two short ``train_round`` calls on the minibatches of one that compiled it first: a run's
+  learner loads compiled loops from the disk cache, estimator/fused.py), and the windows per second of scoring the store (deployment loss and loss by
   origin round read every stored window once per round);
 - evaluation: seconds per deterministic episode of the evaluation protocol, timed on one wave of
   episodes as wide as a run's actor evaluates at once (J* and the baselines from the artifact
@@ -92,9 +92,15 @@ def measure(cfg: RunConfig) -> Rates:
     short = type(tcfg)(**{**tcfg.__dict__, "steps": TRAIN_STEPS})
     torch.set_num_threads(1)
     train_round(model, worker.ident.spec.recurrent, ex, [], short, round_seed=0)  # compiles (once per process)
-    t0 = time.perf_counter()
-    train_round(model, worker.ident.spec.recurrent, ex, [], short, round_seed=1)
-    step_s = (time.perf_counter() - t0) / TRAIN_STEPS
+    # Timed on the warm-up's minibatches, so that no call compiles: another order pads recurrent
+    # chunks to other lengths, and a shape the disk cache lacks compiles for seconds inside the
+    # clock (twice on 2026-12-23 the first estimate's train term was 8-12x a later one's). The
+    # faster of two calls is kept.
+    step_s = float("inf")
+    for _ in range(2):
+        t0 = time.perf_counter()
+        train_round(model, worker.ident.spec.recurrent, ex, [], short, round_seed=0)
+        step_s = min(step_s, (time.perf_counter() - t0) / TRAIN_STEPS)
     t1 = time.perf_counter()
     loss_on(model, worker.ident.spec.recurrent, ex)
     score_rate = sum(len(e.x) for e in ex) / max(time.perf_counter() - t1, 1e-9)

@@ -92,10 +92,10 @@ def measure(cfg: RunConfig) -> Rates:
     short = type(tcfg)(**{**tcfg.__dict__, "steps": TRAIN_STEPS})
     torch.set_num_threads(1)
     train_round(model, worker.ident.spec.recurrent, ex, [], short, round_seed=0)  # compiles (once per process)
-    # Timed on the warm-up's minibatches, so that no call compiles: another order pads recurrent
-    # chunks to other lengths, and a shape the disk cache lacks compiles for seconds inside the
-    # clock (twice on 2026-12-23 the first estimate's train term was 8-12x a later one's). The
-    # faster of two calls is kept.
+    # Timed on the warm-up's own minibatches, so that no timed call can compile: another order may
+    # pad recurrent chunks to other lengths, and a shape not compiled yet would compile inside the
+    # clock. Twice on 2026-12-23 the first estimate's train term was 8-12x a later one's (the cause
+    # was not reproduced). The faster of two calls is kept.
     step_s = float("inf")
     for _ in range(2):
         t0 = time.perf_counter()

@@ -4,7 +4,8 @@ For every distinct (environment, features, policy, estimator, protocol) of the g
 of the real code are timed in this process, without Redis or Ray (a detached rollout worker):
 
 - acting: steps per second of K(phi(history)) over ``envs_per_actor`` copies (collection with the
-  estimator in the loop, ``store=False``), and the mean episode length it met;
+  estimator in the loop, ``store=False``; for a batch stepped whole, a budget that fills every
+  copy), and the mean episode length it met;
 - training: seconds per gradient step of the run's protocol on those trajectories (the faster of
   two short ``train_round`` calls on the minibatches of one that compiled it first: a run's
   learner loads compiled loops from the disk cache, estimator/fused.py), and the windows per second of scoring the store (deployment loss and loss by
@@ -18,8 +19,9 @@ samples_per_round`` steps over ``actors`` actors plus the deployment collection,
 train_steps`` gradient steps (the epochs protocols: their cap, so an upper bound), the stored
 windows scored each round (random deletion's expected survivors), and the evaluation episodes;
 plus a run's start-up (the child's imports, joining the cluster, starting its actors, loading the
-policy and the compiled steps), the one constant of the model: :data:`START_UP_SECONDS`, measured
-by a sweep on the development machine, not in this process (it needs a Ray cluster).
+policy and the compiled steps) and its learner's first loading of the compiled loops, the two
+constants of the model: :data:`START_UP_SECONDS` and :data:`LEARNER_LOAD_SECONDS`, measured by
+sweeps on the development machine, not in this process (it needs a Ray cluster).
 The sweep's wall time is the work of all runs over the cores (``min(parallel, cores)`` runs at
 once, each busy on about one core), never less than its longest run. Not modelled (said in the
 output): the store's writes and round boundaries (under 1% of a round in docs/benchmarks.md).
@@ -43,6 +45,10 @@ PHASES = ("start-up", "collect", "train", "score", "evaluate")
 #: Seconds from a run child's start to its first round: measured by configs/bench-sweep-cores.yaml
 #: on the 2-vCPU development machine, 2026-12-16 (docs/benchmarks.md, third pass): about 10 s
 START_UP_SECONDS = 10.0
+#: Seconds a run's learner spends once, in its first round, loading its compiled loops from the
+#: disk cache: round 1's training minus a later round's, 1.5-1.9 s for every estimator in the
+#: MountainCar and Acrobot grids of 2026-12-23 (docs/benchmarks.md); this process has them loaded.
+LEARNER_LOAD_SECONDS = 1.8
 
 
 @dataclass(frozen=True)
@@ -65,7 +71,7 @@ def measure(cfg: RunConfig) -> Rates:
     """Time the real acting, training and scoring code for ``cfg`` (a few seconds)."""
     import torch
 
-    from ..envs import get_spec, normalise
+    from ..envs import get_spec, normalise, steps_one_by_one
     from ..estimator.training import loss_on, make_example, train_round
     from ..estimator.weights import serialise
     from ..policy import UniversalPolicy
@@ -80,7 +86,13 @@ def measure(cfg: RunConfig) -> Rates:
     try:
         worker.apply_weights(1, *serialise(worker.model, worker.ident, version=1, round_=1))
         worker.collect(2, ACT_STEPS // 2, store=False)  # warm-up: first calls allocate
-        rep = worker.collect(2, ACT_STEPS, store=False)
+        steps = ACT_STEPS
+        if not steps_one_by_one(worker.venv):
+            # A batch is stepped whole, idle copies too: with a budget that fills few copies most
+            # of each step is idle (Acrobot's 2,000 steps filled 4 of 32 copies, and the collect
+            # term came out 3.5x the grid's). Fill every copy, as a round's budget does.
+            steps = max(ACT_STEPS, min(cfg.samples_per_round, cfg.envs_per_actor * worker.max_len))
+        rep = worker.collect(2, steps, store=False)
     finally:
         worker.close()
     trajs = rep.kept
@@ -154,6 +166,7 @@ def run_cost(cfg: RunConfig, rates: Rates) -> dict[str, float]:
     train = steps * rates.seconds_per_gradient_step
     if cfg.deletion == "adaptive":  # one more training per candidate alpha and round
         train *= 1 + len(cfg.alpha_set or ())
+    train += LEARNER_LOAD_SECONDS
     score = 2 * sum(held) / rates.score_windows_per_second  # deployment loss + loss by origin round
     policy = UniversalPolicy.load(cfg.policy_dir())
     evaluate = _eval_episodes(cfg, policy) * rates.eval_seconds_per_episode / cfg.actors

@@ -548,3 +548,57 @@ def test_docs_results_across_policies_rows_match_the_report() -> None:
         assert line in across, line
     assert any("over 2 environment(s), 6 policies" in line for line in table_lines)  # paper's gap
     assert any("over 3 environment(s), 9 policies" in line for line in table_lines)  # normalised gap
+
+
+def test_docs_results_reruns_match_their_reports() -> None:
+    """docs/results.md's "Reruns" section: the rerun verdicts it quotes are the reports' own
+    claim cells on docs/results/reruns-2026-12-23/ (alone, and the MountainCar rerun pooled with
+    the committed paper-scale folders), and the counts of runs whose gaps changed are recomputed
+    here from the committed and the rerun files."""
+    from forgetful.experiments.report import report_markdown, seed_split
+
+    root = Path(__file__).resolve().parents[1]
+    doc = (root / "docs" / "results.md").read_text()
+    section = doc[doc.index("### Reruns: the same grids on another day"):]
+    section = section[:section.index("\n## ")]
+    reruns = root / "docs" / "results" / "reruns-2026-12-23"
+    paper = root / "docs" / "results" / "paper"
+
+    def claim_cells(es) -> set[str]:
+        md = report_markdown(es, seed_split(es), "lstm", "reruns")
+        return {line for line in md.splitlines() if line.startswith("| deletion (best alpha")}
+
+    quoted = {  # folder -> (estimator, cell as the section quotes it, verdict)
+        "mountaincar": [("mlp-narrow", "-0.001 [-0.009, +0.006]", "not detectable"),
+                        ("mlp-wide", "-0.041 [-0.070, -0.012]", "contradicted"),
+                        ("lstm", "-0.111 [-0.242, +0.020]", "not detectable"),
+                        ("gru", "-0.052 [-0.084, -0.020]", "reproduced")],
+        "mountaincar-ppo-seed2": [("lstm", "+0.002 [-0.023, +0.027]", "not detectable")],
+    }
+    for folder, cells in quoted.items():
+        rows = claim_cells(load_results(reruns / folder))
+        for est, cell, verdict in cells:
+            assert cell in section, cell
+            assert any(f"gap of {est} against" in r and f"| {cell} over 1 environment(s) | {verdict}" in r
+                       for r in rows), (folder, est, cell)
+    pooled = [e for f in ("pendulum", "lunarlander", "acrobot") for e in load_results(paper / f)]
+    pooled += load_results(reruns / "mountaincar")
+    assert len(pooled) == 600
+    cell = "| -0.053 [-0.134, +0.004] over 3 environment(s) | not detectable at this power |"
+    assert any(r.startswith("| deletion (best alpha < 1) lowers the gap of lstm against alpha = 1 (fixed-steps)")
+               and cell in r for r in claim_cells(pooled))
+    assert "-0.053 [-0.134, +0.004]" in section
+    # runs whose gaps changed against the committed grid, and the largest change of a mean gap
+    for folder, committed, changed, largest in [("mountaincar", paper / "mountaincar", 37, "0.124"),
+                                                ("mountaincar-ppo-seed2", root / "docs" / "results" / "paper-mountaincar-ppo-seed2", 24, "0.088"),
+                                                ("acrobot", paper / "acrobot", 38, "0.382")]:
+        old = {e.run_id: json.loads(e.path.read_text()) for e in load_results(committed)}
+        new = {e.run_id: json.loads(e.path.read_text()) for e in load_results(reruns / folder)}
+        assert set(old) == set(new) and len(new) == 80
+        moved = [abs(new[k]["robustness_gap"]["mean"] - old[k]["robustness_gap"]["mean"]) for k in new
+                 if (new[k]["robustness_gap"]["per_set"], new[k]["normalised_gap"]["per_set"])
+                 != (old[k]["robustness_gap"]["per_set"], old[k]["normalised_gap"]["per_set"])]
+        assert len(moved) == changed and f"{max(moved):.3f}" == largest, (folder, len(moved), max(moved))
+    text = " ".join(section.split())
+    assert ("37 of the shipped MountainCar grid's 80 runs, 24 of the seed-2 grid's and 38 of Acrobot's end with "
+            "another gap (the largest change of a run's mean gap: 0.124, 0.088 and 0.382)") in text

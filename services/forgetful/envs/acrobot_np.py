@@ -1,7 +1,7 @@
 """Acrobot-v1 as one NumPy batch: gymnasium's RK4 step for every copy in a few array operations.
 
 gymnasium's ``AcrobotEnv.step`` integrates the two-link equations with four calls of ``_dsdt`` on
-NumPy scalars (about 40 microseconds a copy here, most of it Python). This batch evaluates the same
+NumPy scalars (about 50 microseconds a copy here, most of it Python). This batch evaluates the same
 expressions for all copies at once, in the same order and with the same roundings, so a copy
 reproduces gymnasium's ``Acrobot-v1`` (under ``TimeLimit(500)``) bit for bit for the same reset
 seed, context and actions: states, observations, rewards and the terminated and truncated flags
@@ -84,7 +84,7 @@ class AcrobotVectorEnv(NumpyBatchEnv):
     def _dsdt(self, th1, th2, dth1, dth2, a):
         """gymnasium's ``_dsdt`` for every copy: (dtheta1, dtheta2, ddtheta1, ddtheta2)."""
         c = self._c
-        m2, moi, I1, I2 = self._m2, self._moi, self._moi, self._moi
+        m2, I1, I2 = self._m2, self._moi, self._moi
         cos2, sin2 = np.cos(th2), np.sin(th2)
         d1 = c["t1"] + m2 * (c["A"] + c["B"] * cos2) + I1 + I2
         d2 = m2 * (self._lc2sq + c["E"] * cos2) + I2

@@ -1,6 +1,6 @@
 """MountainCar-v0 as one NumPy batch: gymnasium's car for every copy in a few array operations.
 
-gymnasium's ``MountainCarEnv.step`` is a few scalar operations wrapped in about 15 microseconds of
+gymnasium's ``MountainCarEnv.step`` is a few scalar operations wrapped in about 17 microseconds of
 Python a copy. This batch computes the same operations for all copies at once, so a copy
 reproduces gymnasium's ``MountainCar-v0`` (under ``TimeLimit(200)``) bit for bit for the same reset
 seed, context and actions: states, observations, rewards and flags (``tests/test_classic_np.py``).

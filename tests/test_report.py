@@ -602,3 +602,19 @@ def test_docs_results_reruns_match_their_reports() -> None:
     text = " ".join(section.split())
     assert ("37 of the shipped MountainCar grid's 80 runs, 24 of the seed-2 grid's and 38 of Acrobot's end with "
             "another gap (the largest change of a run's mean gap: 0.124, 0.088 and 0.382)") in text
+
+
+def test_docs_results_pendulum_rerun_is_identical() -> None:
+    """docs/results.md's "Reruns": the rerun of Pendulum's random-deletion block gave every run's gaps
+    identical to the committed seed-1 grid's."""
+    root = Path(__file__).resolve().parents[1]
+    new = {e.run_id: json.loads(e.path.read_text())
+           for e in load_results(root / "docs" / "results" / "reruns-2026-12-23" / "pendulum-random")}
+    old = {e.run_id: json.loads(e.path.read_text())
+           for e in load_results(root / "docs" / "results" / "paper-pendulum-sac-seed1")}
+    assert len(new) == 80 and set(new) <= set(old)
+    for k, d in new.items():
+        for gap in ("robustness_gap", "normalised_gap"):
+            assert d[gap]["per_set"] == old[k][gap]["per_set"], (k, gap)
+    doc = " ".join((root / "docs" / "results.md").read_text().split())
+    assert "gave all 80 runs' gaps identical to the committed ones" in doc

@@ -167,6 +167,32 @@ def test_redis_killed_and_restarted_mid_collect(ray_cluster, fault_dir, baseline
     client.close()
 
 
+def test_resume_after_the_last_weights_were_published_acts_with_the_rounds_own(ray_cluster, baseline, server,
+                                                                                tmp_path) -> None:
+    """The driver died after round 2 published weights version 2 and ended its boundary, before
+    state.json recorded the round. The resume collects round 2 again: with version 1, the round's
+    own weights (not the latest published, which gave a policy lag of -1 and a run that could never
+    finish), and the run ends as the uninterrupted one."""
+    Run(tiny(), tmp_path, deploy=DeployConfig(redis=server.url)).execute()
+    state = json.loads((tmp_path / "state.json").read_text())
+    assert state["completed_rounds"] == [1, 2]
+    state["completed_rounds"] = [1]
+    state["rounds"] = [e for e in state["rounds"] if e["round"] == 1]
+    state.pop("deployment", None)
+    (tmp_path / "state.json").write_text(json.dumps(state))
+    (tmp_path / "result.json").unlink()
+    client = server.client()
+    store = TrajectoryStore(client, RUN_ID)
+    assert WeightsTable(store).latest_version() == 2 and max(e.round for e in store.round_reports()) == 2
+    res = Run.resume(tmp_path, DeployConfig(redis=server.url)).execute()
+    assert [e["weights_version"] for e in res["rounds"]] == [1, 2]
+    assert [e["weights_versions_used"] for e in res["rounds"]] == [[0], [1]]
+    check_store_consistent(store)
+    _versions_once(WeightsTable(store), 2)
+    _same_as_baseline(res, store, baseline)
+    client.close()
+
+
 def test_store_full_stops_cleanly_and_evicts_nothing(ray_cluster, redis_factory, tmp_path) -> None:
     s = redis_factory()
     c = s.client()

@@ -1,9 +1,11 @@
 """The rollout worker: weights and contexts in, whole tagged trajectories into the store.
 
 A plain class; the runtime makes it a Ray actor with ``ray.remote(RolloutWorker)``. It never sees
-the learner: it pulls ``(version, weights)`` from a :class:`~forgetful.estimator.table.WeightsTable`
-and applies them only when the version is newer than the one it holds (an older version is an
-error: versions only move forward).
+the learner: it pulls ``(version, weights)`` from a :class:`~forgetful.estimator.table.WeightsTable`.
+Round ``r`` acts with exactly version ``r - 1``, never with the latest published one: a run resumed
+after its learner published round ``r``'s weights but before round ``r`` was recorded collects
+round ``r`` again, and must collect the same trajectories as the first time. Weights pushed with
+:meth:`RolloutWorker.apply_weights` only move forward.
 
 Budget. A round's budget B is split over K actors as ``B // K`` each, the first ``B % K`` actors
 taking one step more. Inside an actor, N environment copies run episodes side by side; an episode
@@ -145,23 +147,27 @@ class RolloutWorker:
             raise WeightsError(f"weights version went backwards: holding {self.version}, offered {version}")
         if version == self.version:
             return False
+        self._load(version, manifest, blob)
+        return True
+
+    def _load(self, version: int, manifest: bytes, blob: bytes) -> None:
         _, m = load_weights(manifest, blob, self.ident, self.model)
         if int(m.version) != int(version):
             raise WeightsError(f"weights manifest says version {m.version}, published as {version}")
         self.version = int(version)
-        return True
 
-    def pull_weights(self, at_least: int = 0) -> int:
+    def pull_weights(self, version: int) -> int:
+        """Hold exactly weights ``version`` (from the table; a detached worker must already hold it)."""
+        if version == self.version:
+            return version
         if self.weights is None:  # detached: only what apply_weights gave it
-            if self.version < at_least:
-                raise WeightsError(f"detached worker holds weights version {self.version}, not {at_least}")
-            return self.version
+            raise WeightsError(f"detached worker holds weights version {self.version}, not {version}")
         latest = self.weights.latest_version()
-        if latest < at_least:
-            raise WeightsError(f"weights version {at_least} is not published (latest is {latest})")
-        if latest > self.version:
-            manifest, blob = self.weights.get(latest)
-            self.apply_weights(latest, manifest, blob)
+        if latest < version:
+            raise WeightsError(f"weights version {version} is not published (latest is {latest})")
+        if version == 0:  # the estimator's initial weights are never published
+            raise WeightsError(f"weights version 0 is the unpublished initial estimator (holding {self.version})")
+        self._load(version, *self.weights.get(version))
         return self.version
 
     # -- collection ------------------------------------------------------------------------------
@@ -178,7 +184,7 @@ class RolloutWorker:
             raise WeightsError("a detached worker (no Redis) collects with store=False only")
         use_true = round_ == 1
         if not use_true:
-            self.pull_weights(at_least=round_ - 1)
+            self.pull_weights(round_ - 1)  # exactly: a later version may be published (a resume)
         n, F = cfg.num_envs, len(self.features)
         rng = np.random.default_rng([cfg.seed, round_, cfg.actor])
         obs_dim = self.ident.layout.obs_dim
@@ -311,9 +317,7 @@ class RolloutWorker:
         """
         from ..evaluate import evaluate_returns
 
-        self.pull_weights(at_least=version)
-        if self.version != version:
-            raise WeightsError(f"evaluation asked for weights version {version}, the latest is {self.version}")
+        self.pull_weights(version)
         layout = self.ident.layout
         return evaluate_returns(self.policy, np.asarray(contexts, np.float64),
                                 lambda c: EstimatorProvider(self.model, layout, len(c)), episodes, seed,

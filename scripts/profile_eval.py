@@ -10,9 +10,9 @@ estimator (its weights change how long episodes last, not what a step costs), on
 the evaluation sets' contexts (``sample_eval``). Each piece is timed by wrapping its method
 with a clock; the wrappers add about 1 us per call. Prints seconds and shares per piece.
 gymnasium environments only. Where ``make_vec`` steps the environment as one NumPy batch
-(Pendulum, Acrobot, MountainCar), the same evaluation runs twice in the call, with the batch and
-with gymnasium's own copies, and the script prints the ratio of their times and whether the two
-gave the same returns to the bit.
+(Pendulum, Acrobot, MountainCar) or with lean copies (LunarLander), the same evaluation runs twice
+in the call, with those and with gymnasium's own copies, and the script prints the ratio of their
+times and whether the two gave the same returns to the bit.
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ from forgetful.runtime.config import RunConfig  # noqa: E402
 
 
 def main(env: str = "lunarlander", arch: str = "lstm", contexts: int = 100) -> None:
-    """Profile the evaluation; where ``make_vec`` gives a NumPy batch, profile it beside
-    gymnasium's own copies in the same call and print the ratio and whether the returns agree."""
+    """Profile the evaluation; where ``make_vec`` gives a NumPy batch or lean copies, profile them
+    beside gymnasium's own copies in the same call and print the ratio and whether the returns agree."""
     torch.set_num_threads(1)
     spec = get_spec(env)
     if spec.backend != "gymnasium":
@@ -55,18 +55,26 @@ def main(env: str = "lunarlander", arch: str = "lstm", contexts: int = 100) -> N
     policy = UniversalPolicy.load(folder)
     feats = tuple(policy.features)
     ctx = sample_eval(spec.name, feats, contexts).values
-    probe = make_vec(env, [{f: spec.feature(f).default for f in feats}])
-    batched = not steps_one_by_one(probe)
-    probe.close()
-    runs = [("the NumPy batch", False), ("gymnasium's copies", True)] if batched else [("gymnasium's copies", False)]
+    default = [{f: spec.feature(f).default for f in feats}]
+    ours, theirs = make_vec(env, default), make_vec(env, default, gymnasium_copies=True)
+    two = _stepped(ours) is not _stepped(theirs)  # a NumPy batch or lean copies: ours beside gymnasium's
+    batch = not steps_one_by_one(ours)
+    label = "the NumPy batch" if batch else f"the lean copies ({_stepped(ours).__name__})"
+    ours.close()
+    theirs.close()
+    runs = [(label, False), ("gymnasium's copies", True)] if two else [("gymnasium's copies", False)]
     results = {}
-    for label, gymnasium_copies in runs:
-        total, j = _profile(env, arch, policy, feats, ctx, gymnasium_copies, label)
-        results[label] = (total, j)
-    if batched:
-        (tb, jb), (tg, jg) = results["the NumPy batch"], results["gymnasium's copies"]
-        print(f"{env} {arch}: the NumPy batch takes {tb:.2f} s, gymnasium's copies {tg:.2f} s: "
+    for name, gymnasium_copies in runs:
+        results[name] = _profile(env, arch, policy, feats, ctx, gymnasium_copies, name)
+    if two:
+        (tb, jb), (tg, jg) = results[label], results["gymnasium's copies"]
+        print(f"{env} {arch}: {label} {'takes' if batch else 'take'} {tb:.2f} s, gymnasium's copies {tg:.2f} s: "
               f"{tg / tb:.2f}x; returns identical: {bool(np.array_equal(jb, jg))}")
+
+
+def _stepped(venv):
+    """The class whose ``step`` moves the copies: the environment's (copies stepped one by one) or the batch's."""
+    return type(venv.envs[0].unwrapped) if steps_one_by_one(venv) else type(venv)
 
 
 def _profile(env, arch, policy, feats, ctx, gymnasium_copies: bool, label: str):
@@ -89,9 +97,9 @@ def _profile(env, arch, policy, feats, ctx, gymnasium_copies: bool, label: str):
         saved.append((owner, attr, getattr(owner, attr)))
         setattr(owner, attr, timed(name, getattr(owner, attr)))
 
-    probe = make_vec(env, [{f: spec.feature(f).default for f in feats}], numpy_batch=not gymnasium_copies)
+    probe = make_vec(env, [{f: spec.feature(f).default for f in feats}], gymnasium_copies=gymnasium_copies)
     stepwise = steps_one_by_one(probe)
-    stepped = type(probe.envs[0].unwrapped) if stepwise else type(probe)
+    stepped = _stepped(probe)
     probe.close()
     env_key = f"environment ({stepped.__name__}.step)"
     patch(stepped, "step", env_key)
@@ -107,7 +115,7 @@ def _profile(env, arch, policy, feats, ctx, gymnasium_copies: bool, label: str):
     if gymnasium_copies:
         unpatched = saved[-1][2]
         returns.make_vec = timed("making the environments",
-                                 lambda *a, **k: unpatched(*a, **{**k, "numpy_batch": False}))
+                                 lambda *a, **k: unpatched(*a, **{**k, "gymnasium_copies": True}))
     ident = estimator_identity("profile", env, feats, arch, RunConfig().history, policy)  # a run's default window
     torch.manual_seed(0)
     model = build(ident.spec)

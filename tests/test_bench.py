@@ -112,8 +112,8 @@ def test_bench_all_is_every_part_in_order() -> None:
 def test_profile_eval_script_accounts_for_the_whole_evaluation() -> None:
     """scripts/profile_eval.py (docs/benchmarks.md, "What bounds the evaluation"): the top-level
     pieces and the rest add up to the evaluation's time, every piece is non-negative; where the
-    environment is a NumPy batch, gymnasium's copies are profiled beside it and the two give the
-    same returns; an environment it cannot profile gets one line naming it."""
+    environment is a NumPy batch (or LunarLander's lean copies), gymnasium's copies are profiled
+    beside it and the two give the same returns; an environment it cannot profile gets one line naming it."""
     import re
     from pathlib import Path
 
@@ -136,6 +136,11 @@ def test_profile_eval_script_accounts_for_the_whole_evaluation() -> None:
         assert sum(float(s) for _, s, _ in pieces) == pytest.approx(float(head.group(3)), abs=0.02 * len(pieces))
     assert re.search(r"^mountaincar mlp-narrow: the NumPy batch takes [\d.]+ s, gymnasium's copies [\d.]+ s: "
                      r"[\d.]+x; returns identical: True$", out, re.M), out
+    lander = subprocess.run([sys.executable, str(script), "lunarlander", "mlp-narrow", "2"], capture_output=True,
+                            text=True, check=True, timeout=180).stdout
+    assert "environment (LeanLunarLander.step)" in lander and "environment (LunarLander.step)" in lander, lander
+    assert re.search(r"^lunarlander mlp-narrow: the lean copies \(LeanLunarLander\) take [\d.]+ s, gymnasium's "
+                     r"copies [\d.]+ s: [\d.]+x; returns identical: True$", lander, re.M), lander
     bad = subprocess.run([sys.executable, str(script), "brax-ant", "lstm", "3"], capture_output=True, text=True,
                          timeout=120)
     assert bad.returncode == 1 and "'brax-ant'" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

@@ -34,7 +34,7 @@ def test_make_vec_gives_the_numpy_batch(name):
     assert isinstance(v, _CLASS[name])
     assert not steps_one_by_one(v) and seeds_per_copy(v)
     assert v.max_episode_steps == gym.spec(get_spec(name).env_id).max_episode_steps
-    g = make_vec(name, [None] * 3, numpy_batch=False)
+    g = make_vec(name, [None] * 3, gymnasium_copies=True)
     assert isinstance(g, gym.vector.SyncVectorEnv) and steps_one_by_one(g)
     assert v.single_observation_space == g.single_observation_space
     assert v.single_action_space == g.single_action_space
@@ -45,7 +45,7 @@ def test_matches_gymnasium_bit_for_bit_across_resets_and_contexts(name):
     rng = np.random.default_rng(11)
     n = 32
     ctxs = [_DRAW[name](rng) for _ in range(n)]
-    ours, ref = make_vec(name, ctxs), make_vec(name, ctxs, numpy_batch=False)
+    ours, ref = make_vec(name, ctxs), make_vec(name, ctxs, gymnasium_copies=True)
     seeds = [int(s) for s in rng.integers(0, 2**31, n)]
     o1, _ = ours.reset(seed=seeds)
     o2, _ = ref.reset(seed=seeds)
@@ -145,7 +145,7 @@ def test_rollout_worker_collects_the_same_trajectories_with_the_batch(name, monk
     contexts = UniversalPolicy.load(pdir).train_contexts().values
 
     def collect(numpy_batch: bool):
-        monkeypatch.setattr(W, "make_vec", functools.partial(make_vec, numpy_batch=numpy_batch))
+        monkeypatch.setattr(W, "make_vec", functools.partial(make_vec, gymnasium_copies=not numpy_batch))
         torch.manual_seed(0)  # the same untrained estimator for both workers
         w = W.RolloutWorker(W.WorkerConfig(run_id="np-check", actor=0, env=name, features=feats, policy_dir=str(pdir),
                                            estimator="mlp-narrow", num_envs=8, seed=3), None, contexts)

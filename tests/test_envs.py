@@ -105,7 +105,7 @@ def test_bad_names_and_bounds_are_refused(bad, match) -> None:
 @pytest.mark.parametrize("numpy_batch", [True, False])
 def test_vector_env_steps_copies_with_their_own_contexts(numpy_batch: bool) -> None:
     ctxs = [{"g": 5.0}, {"g": 15.0}, {"g": 5.0}]
-    venv = E.make_vec("pendulum", ctxs, seed=3, numpy_batch=numpy_batch)
+    venv = E.make_vec("pendulum", ctxs, seed=3, gymnasium_copies=not numpy_batch)
     venv.reset(seed=[1, 2, 1])
     acts = np.full((3, 1), 0.5, dtype=np.float32)
     for _ in range(20):

@@ -11,7 +11,7 @@ from forgetful.envs.pendulum_np import PendulumVectorEnv
 
 
 def _pair(contexts):
-    return make_vec("pendulum", contexts), make_vec("pendulum", contexts, numpy_batch=False)
+    return make_vec("pendulum", contexts), make_vec("pendulum", contexts, gymnasium_copies=True)
 
 
 def _states(gym_venv) -> np.ndarray:
@@ -22,7 +22,7 @@ def test_make_vec_gives_the_numpy_batch():
     v = make_vec("pendulum", [None] * 3)
     assert isinstance(v, PendulumVectorEnv)
     assert not steps_one_by_one(v) and seeds_per_copy(v)
-    g = make_vec("pendulum", [None] * 3, numpy_batch=False)
+    g = make_vec("pendulum", [None] * 3, gymnasium_copies=True)
     assert isinstance(g, gym.vector.SyncVectorEnv) and steps_one_by_one(g)
 
 

@@ -81,6 +81,12 @@ NUMPY_BATCHES: dict[str, str] = {
     "mountaincar": ".mountaincar_np.MountainCarVectorEnv",
 }
 
+#: environments whose copies :func:`make_vec` builds with a leaner class of the same dynamics
+#: (name -> module.function taking gymnasium's make kwargs; imported on use)
+LEAN_COPIES: dict[str, str] = {
+    "lunarlander": ".lunarlander_lean.make_lean",
+}
+
 
 def make_vec(name: str, contexts: Sequence[Mapping[str, float] | None], seed: int | None = None,
              autoreset_mode: gym.vector.AutoresetMode = gym.vector.AutoresetMode.DISABLED,
@@ -91,10 +97,11 @@ def make_vec(name: str, contexts: Sequence[Mapping[str, float] | None], seed: in
     resets finished copies with ``options={"reset_mask": mask}`` and may give each a new context
     first with :func:`set_contexts`); Brax environments become one vmapped batch with a per-copy
     system (:class:`~forgetful.envs.brax_env.BraxVectorEnv`). Pendulum, Acrobot and MountainCar
-    become one NumPy batch (:data:`NUMPY_BATCHES`, gymnasium's dynamics bit for bit) unless
-    ``numpy_batch=False`` asks for gymnasium's own copies.
+    become one NumPy batch (:data:`NUMPY_BATCHES`), LunarLander's copies a leaner class
+    (:data:`LEAN_COPIES`), each gymnasium's dynamics bit for bit; ``gymnasium_copies=True`` asks
+    for gymnasium's own environments instead.
     """
-    numpy_batch = bool(kwargs.pop("numpy_batch", True))
+    ours = not bool(kwargs.pop("gymnasium_copies", False))
     spec = get_spec(name)
     ctxs = [spec.full_context(c) for c in contexts]
     if not ctxs:
@@ -103,19 +110,24 @@ def make_vec(name: str, contexts: Sequence[Mapping[str, float] | None], seed: in
         from .brax_env import BraxVectorEnv
 
         venv: gym.vector.VectorEnv = BraxVectorEnv(spec, ctxs, **kwargs)
-    elif (spec.name in NUMPY_BATCHES and numpy_batch and not kwargs and not spec.make_kwargs
+    elif (spec.name in NUMPY_BATCHES and ours and not kwargs and not spec.make_kwargs
           and autoreset_mode == gym.vector.AutoresetMode.DISABLED):
-        module, cls = NUMPY_BATCHES[spec.name].rsplit(".", 1)
-        batch = getattr(importlib.import_module(module, __package__), cls)
+        batch = _imported(NUMPY_BATCHES[spec.name])
         venv = batch(spec, ctxs, max_episode_steps=int(gym.spec(spec.env_id).max_episode_steps))
     else:
-        fns = [(lambda c=c: ContextualEnv(gym.make(spec.env_id, **{**spec.make_kwargs, **kwargs}),
-                                          spec, c)) for c in ctxs]
+        make_one = (_imported(LEAN_COPIES[spec.name]) if spec.name in LEAN_COPIES and ours
+                    else lambda **kw: gym.make(spec.env_id, **kw))
+        fns = [(lambda c=c: ContextualEnv(make_one(**{**spec.make_kwargs, **kwargs}), spec, c)) for c in ctxs]
         venv = gym.vector.SyncVectorEnv(fns, autoreset_mode=autoreset_mode)
     if seed is not None:
         venv.action_space.seed(seed)
         venv.reset(seed=seed)
     return venv
+
+
+def _imported(path: str):
+    module, attr = path.rsplit(".", 1)
+    return getattr(importlib.import_module(module, __package__), attr)
 
 
 def set_contexts(venv: gym.vector.VectorEnv, contexts: Sequence[Mapping[str, float] | None],

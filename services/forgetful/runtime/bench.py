@@ -102,7 +102,7 @@ def _raw_venv(env: str, num_envs: int, seed: int = 0, gymnasium_copies: bool = F
     MountainCar): the layout the reference steps, for comparison."""
     from ..envs import make_vec
 
-    kw = {"numpy_batch": False} if gymnasium_copies else {}
+    kw = {"gymnasium_copies": True} if gymnasium_copies else {}
     venv = make_vec(env, [None] * num_envs, seed=seed, **kw)
     venv.action_space.seed(seed)
     venv.reset(seed=seed)

@@ -618,3 +618,38 @@ def test_docs_results_pendulum_rerun_is_identical() -> None:
             assert d[gap]["per_set"] == old[k][gap]["per_set"], (k, gap)
     doc = " ".join((root / "docs" / "results.md").read_text().split())
     assert "gave all 80 runs' gaps identical to the committed ones" in doc
+
+
+def test_docs_results_lunarlander_rerun_counts() -> None:
+    """docs/results.md's "Reruns": the LunarLander random block's first 48 runs, rerun, against the
+    committed grid: how many end with another gap, the largest changes, the GRU's runs unchanged,
+    and the alphas seeds 0-2 choose in each gap (lowest mean over those seeds, alpha < 1)."""
+    import statistics
+
+    root = Path(__file__).resolve().parents[1]
+    new = {e.run_id: e for e in load_results(root / "docs" / "results" / "reruns-2026-12-23" / "lunarlander-random")}
+    old = {e.run_id: e for e in load_results(root / "docs" / "results" / "paper" / "lunarlander")}
+    assert len(new) == 48 and set(new) <= set(old)
+    assert {e.seed for e in new.values()} == {0, 1, 2} and {e.deletion for e in new.values()} == {"random"}
+    changed = [k for k in new if (new[k].gap_per_set, new[k].norm_per_set) != (old[k].gap_per_set, old[k].norm_per_set)]
+    moved = [abs(new[k].gap - old[k].gap) for k in changed]
+    moved_norm = [abs(new[k].norm_gap - old[k].norm_gap) for k in changed]
+    assert len(changed) == 28 and not any(new[k].estimator == "gru" for k in changed)
+    assert (f"{max(moved):.3f}", f"{statistics.median(moved):.3f}", f"{max(moved_norm):.3f}") == ("31.817", "10.034", "0.066")
+
+    def chosen(entries, gap: str) -> tuple[float, ...]:
+        out = []
+        for est in ("mlp-wide", "mlp-narrow", "lstm", "gru"):
+            means = {a: statistics.mean(getattr(e, gap) for e in entries if e.estimator == est and e.alpha == a)
+                     for a in (0.5, 0.8, 0.9)}
+            out.append(min(means, key=means.get))
+        return tuple(out)
+
+    same_seeds = [old[k] for k in new]
+    assert chosen(new.values(), "norm_gap") == chosen(same_seeds, "norm_gap") == (0.5, 0.9, 0.9, 0.5)
+    assert chosen(new.values(), "gap") == (0.9, 0.5, 0.9, 0.8) and chosen(same_seeds, "gap") == (0.8, 0.8, 0.9, 0.8)
+    doc = " ".join((root / "docs" / "results.md").read_text().split())
+    for quoted in ("28 of the 48 end with another gap", "31.817 (its median 10.034 among the 28)",
+                   "of its normalised gap 0.066", "all 12 GRU runs (and 8 others)",
+                   "(0.5, 0.9, 0.9, 0.5)", "(mlp-wide 0.8 to 0.9, mlp-narrow 0.8 to 0.5)"):
+        assert quoted in doc, quoted

@@ -132,34 +132,10 @@ def test_shipped_j_star_reproduced_by_the_batch(name):
 def test_rollout_worker_collects_the_same_trajectories_with_the_batch(name, monkeypatch):
     """A rollout worker steps a NumPy batch whole (idle copies too, their results ignored) and
     gymnasium's copies one by one: the rounds it collects are the same, step for step."""
-    import functools
-
-    import torch
-
-    from forgetful.estimator.weights import serialise
-    from forgetful.policy import UniversalPolicy, shipped_policy_dir
-    from forgetful.rollout import worker as W
+    from rolloutkit import assert_same_rounds, worker_rounds
 
     feats = tuple(get_spec(name).feature_names)
-    pdir = shipped_policy_dir(name, feats)
-    contexts = UniversalPolicy.load(pdir).train_contexts().values
-
-    def collect(numpy_batch: bool):
-        monkeypatch.setattr(W, "make_vec", functools.partial(make_vec, gymnasium_copies=not numpy_batch))
-        torch.manual_seed(0)  # the same untrained estimator for both workers
-        w = W.RolloutWorker(W.WorkerConfig(run_id="np-check", actor=0, env=name, features=feats, policy_dir=str(pdir),
-                                           estimator="mlp-narrow", num_envs=8, seed=3), None, contexts)
-        try:
-            assert steps_one_by_one(w.venv) == (not numpy_batch)
-            w.apply_weights(1, *serialise(w.model, w.ident, version=1, round_=1))
-            return [w.collect(r, 1200, store=False).kept for r in (1, 2)]  # true context, then the estimator
-        finally:
-            w.close()
-
-    ours, ref = collect(True), collect(False)
-    for r1, r2 in zip(ours, ref):
-        assert len(r1) == len(r2) and sum(t.steps for t in r1) == 1200
-        for a, b in zip(r1, r2):
-            assert a.id == b.id and a.terminated == b.terminated and a.truncated == b.truncated
-            for f in ("observations", "actions", "rewards", "context"):
-                assert np.array_equal(getattr(a, f), getattr(b, f)), f
+    ours, stepwise = worker_rounds(monkeypatch, name, feats, False, 8, 1200, "np-check")
+    ref, ref_stepwise = worker_rounds(monkeypatch, name, feats, True, 8, 1200, "np-check")
+    assert not stepwise and ref_stepwise
+    assert_same_rounds(ours, ref, 1200)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 
 import gymnasium as gym
 import numpy as np
@@ -87,34 +86,11 @@ def test_one_env_keeps_gymnasium_semantics():
 def test_rollout_worker_collects_the_same_trajectories_with_the_lean_copies(monkeypatch):
     """The shipped lander (its landings end episodes with the +100 of a body gone to sleep), true
     context in round 1, an estimator in round 2: the same rounds with either kind of copies."""
-    import torch
+    from rolloutkit import assert_same_rounds, worker_rounds
 
-    from forgetful.estimator.weights import serialise
-    from forgetful.policy import UniversalPolicy, shipped_policy_dir
-    from forgetful.rollout import worker as W
-
-    pdir = shipped_policy_dir("lunarlander", FEATS)
-    contexts = UniversalPolicy.load(pdir).train_contexts().values
-
-    def collect(gymnasium_copies: bool):
-        monkeypatch.setattr(W, "make_vec", functools.partial(make_vec, gymnasium_copies=gymnasium_copies))
-        torch.manual_seed(0)
-        w = W.RolloutWorker(W.WorkerConfig(run_id="lean-check", actor=0, env="lunarlander", features=FEATS,
-                                           policy_dir=str(pdir), estimator="mlp-narrow", num_envs=6, seed=3),
-                            None, contexts)
-        try:
-            w.apply_weights(1, *serialise(w.model, w.ident, version=1, round_=1))
-            return [w.collect(r, 2500, store=False).kept for r in (1, 2)]
-        finally:
-            w.close()
-
-    ours, ref = collect(False), collect(True)
-    for r1, r2 in zip(ours, ref):
-        assert len(r1) == len(r2) and sum(t.steps for t in r1) == 2500
-        for a, b in zip(r1, r2):
-            assert a.id == b.id and a.terminated == b.terminated and a.truncated == b.truncated
-            for f in ("observations", "actions", "rewards", "context"):
-                assert np.array_equal(getattr(a, f), getattr(b, f)), f
+    ours, _ = worker_rounds(monkeypatch, "lunarlander", FEATS, False, 6, 2500, "lean-check")
+    ref, _ = worker_rounds(monkeypatch, "lunarlander", FEATS, True, 6, 2500, "lean-check")
+    assert_same_rounds(ours, ref, 2500)
 
 
 def test_shipped_j_star_reproduced_by_the_lean_copies():

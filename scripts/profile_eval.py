@@ -8,7 +8,10 @@ Runs ``evaluate_returns`` exactly as a run's evaluation does (10 deterministic e
 context, waves of up to 1,000 episodes) with the environment's shipped policy and an untrained
 estimator (its weights change how long episodes last, not what a step costs), on the first of
 the evaluation sets' contexts (``sample_eval``). Each piece is timed by wrapping its method
-with a clock; the wrappers add about 1 us per call. Prints seconds and shares per piece.
+with a clock; the wrappers add about 1 us per call. Prints seconds and shares per piece, then
+the evaluation's ceiling: the time of the physics (LunarLander's ``b2World.Step``; elsewhere the
+environment's whole ``step``) and of the two networks alone, each piece less its clock's own cost
+(measured on an empty call), and the share of the evaluation's time that ceiling is.
 gymnasium environments only. Where ``make_vec`` steps the environment as one NumPy batch
 (Pendulum, Acrobot, MountainCar) or with lean copies (LunarLander), the same evaluation runs twice
 in the call, with those and with gymnasium's own copies, and the script prints the ratio of their
@@ -116,6 +119,8 @@ def _profile(env, arch, policy, feats, ctx, gymnasium_copies: bool, label: str):
         unpatched = saved[-1][2]
         returns.make_vec = timed("making the environments",
                                  lambda *a, **k: unpatched(*a, **{**k, "gymnasium_copies": True}))
+    per_call = _clock_cost(timed)
+    del clock["empty"], calls["empty"]
     ident = estimator_identity("profile", env, feats, arch, RunConfig().history, policy)  # a run's default window
     torch.manual_seed(0)
     model = build(ident.spec)
@@ -134,7 +139,32 @@ def _profile(env, arch, policy, feats, ctx, gymnasium_copies: bool, label: str):
         print(f"  {name}: {s:.2f} s ({s / total:.0%})")
     rest = total - sum(v for k, v in clock.items() if not k.startswith(" "))  # nested pieces counted once
     print(f"  the rest (gymnasium's wrappers, the loop's bookkeeping): {rest:.2f} s ({rest / total:.0%})")
+    physics = "  of which Box2D's b2World.Step" if "  of which Box2D's b2World.Step" in clock else env_key
+    floor = {k: max(clock[k] - calls[k] * per_call, 0.0)
+             for k in (physics, "estimator (estimate)", "estimator (observe)", "policy (act)")}
+    ceiling = sum(floor.values())
+    print(f"  ceiling, the physics ({physics.strip().removeprefix('of which ')}) and the networks alone, less {per_call * 1e6:.2f} us a "
+          f"clock: {ceiling:.2f} s; the evaluation takes {total / ceiling:.2f}x that")
     return total, j
+
+
+def _clock_cost(timed) -> float:
+    """Seconds one clock wrapper adds to a call (the least of several timings of an empty call)."""
+    empty = timed("empty", lambda: None)
+    best = float("inf")
+    for _ in range(20):
+        t = time.perf_counter()
+        for _ in range(2000):
+            empty()
+        best = min(best, (time.perf_counter() - t) / 2000)
+    bare = float("inf")
+    nothing = lambda: None  # noqa: E731
+    for _ in range(20):
+        t = time.perf_counter()
+        for _ in range(2000):
+            nothing()
+        bare = min(bare, (time.perf_counter() - t) / 2000)
+    return max(best - bare, 0.0)
 
 
 if __name__ == "__main__":

@@ -134,11 +134,18 @@ def test_profile_eval_script_accounts_for_the_whole_evaluation() -> None:
         assert names[-1].startswith("the rest")
         assert all(float(s) >= 0 for _, s, _ in pieces)
         assert sum(float(s) for _, s, _ in pieces) == pytest.approx(float(head.group(3)), abs=0.02 * len(pieces))
+        ceiling = re.search(rf"^  ceiling, the physics \(environment \({stepped}\.step\)\) and the networks alone, "
+                            r"less [\d.]+ us a clock: ([\d.]+) s; the evaluation takes ([\d.]+)x that$", block, re.M)
+        assert ceiling is not None, block
+        # disjoint pieces of the evaluation, each less its clocks: never more than the whole
+        assert 0 < float(ceiling.group(1)) <= float(head.group(3)) + 0.01 and float(ceiling.group(2)) >= 0.99
     assert re.search(r"^mountaincar mlp-narrow: the NumPy batch takes [\d.]+ s, gymnasium's copies [\d.]+ s: "
                      r"[\d.]+x; returns identical: True$", out, re.M), out
     lander = subprocess.run([sys.executable, str(script), "lunarlander", "mlp-narrow", "2"], capture_output=True,
                             text=True, check=True, timeout=180).stdout
     assert "environment (LeanLunarLander.step)" in lander and "environment (LunarLander.step)" in lander, lander
+    assert len(re.findall(r"^  ceiling, the physics \(Box2D's b2World\.Step\) and the networks alone", lander,
+                          re.M)) == 2, lander
     assert re.search(r"^lunarlander mlp-narrow: the lean copies \(LeanLunarLander\) take [\d.]+ s, gymnasium's "
                      r"copies [\d.]+ s: [\d.]+x; returns identical: True$", lander, re.M), lander
     bad = subprocess.run([sys.executable, str(script), "brax-ant", "lstm", "3"], capture_output=True, text=True,

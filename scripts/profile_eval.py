@@ -143,28 +143,27 @@ def _profile(env, arch, policy, feats, ctx, gymnasium_copies: bool, label: str):
     floor = {k: max(clock[k] - calls[k] * per_call, 0.0)
              for k in (physics, "estimator (estimate)", "estimator (observe)", "policy (act)")}
     ceiling = sum(floor.values())
-    print(f"  ceiling, the physics ({physics.strip().removeprefix('of which ')}) and the networks alone, less {per_call * 1e6:.2f} us a "
-          f"clock: {ceiling:.2f} s; the evaluation takes {total / ceiling:.2f}x that")
+    print(f"  ceiling, the physics ({physics.strip().removeprefix('of which ')}) and the networks alone, "
+          f"less {per_call * 1e6:.2f} us a clock: {ceiling:.2f} s; the evaluation takes {total / ceiling:.2f}x that")
     return total, j
 
 
 def _clock_cost(timed) -> float:
-    """Seconds one clock wrapper adds to a call (the least of several timings of an empty call)."""
-    empty = timed("empty", lambda: None)
-    best = float("inf")
-    for _ in range(20):
-        t = time.perf_counter()
-        for _ in range(2000):
-            empty()
-        best = min(best, (time.perf_counter() - t) / 2000)
-    bare = float("inf")
-    nothing = lambda: None  # noqa: E731
-    for _ in range(20):
-        t = time.perf_counter()
-        for _ in range(2000):
-            nothing()
-        bare = min(bare, (time.perf_counter() - t) / 2000)
-    return max(best - bare, 0.0)
+    """Seconds one clock wrapper adds to a call: an empty call with and without it, the least of 20
+    timings of 2,000 calls each."""
+    def least(f) -> float:
+        best = float("inf")
+        for _ in range(20):
+            t = time.perf_counter()
+            for _ in range(2000):
+                f()
+            best = min(best, (time.perf_counter() - t) / 2000)
+        return best
+
+    def nothing() -> None:
+        return None
+
+    return max(least(timed("empty", nothing)) - least(nothing), 0.0)
 
 
 if __name__ == "__main__":

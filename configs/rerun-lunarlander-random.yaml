@@ -1,8 +1,7 @@
 # configs/paper-lunarlander.yaml's random-deletion block alone (80 fixed-steps runs, the shipped lander): the same
 # settings, so the same run ids as the committed grid in docs/results/paper/lunarlander. Run again on 2026-12-23 with
-# the lean LunarLander copies and stopped after seeds 0-2 (docs/results.md, "Reruns"); to go on from those 48 runs:
-#   cp -r docs/results/reruns-2026-12-23/lunarlander-random /tmp/lunarlander-random
-#   forgetful sweep configs/rerun-lunarlander-random.yaml --out /tmp/lunarlander-random
+# the lean LunarLander copies, seeds 0-2 first and seeds 3-4 from that exported part (a sweep skips the runs its
+# folder already holds); exported to docs/results/reruns-2026-12-23/lunarlander-random (docs/results.md, "Reruns").
 name: rerun-lunarlander-random
 parallel: 2
 settings:

@@ -621,7 +621,7 @@ def test_docs_results_pendulum_rerun_is_identical() -> None:
 
 
 def test_docs_results_lunarlander_rerun_counts() -> None:
-    """docs/results.md's "Reruns": the LunarLander random block's first 48 runs, rerun, against the
+    """docs/results.md's "Reruns": the LunarLander random block's 80 runs, rerun, against the
     committed grid: how many end with another gap, the largest changes, the GRU's runs unchanged,
     and the alphas seeds 0-2 choose in each gap (lowest mean over those seeds, alpha < 1)."""
     import statistics
@@ -629,27 +629,62 @@ def test_docs_results_lunarlander_rerun_counts() -> None:
     root = Path(__file__).resolve().parents[1]
     new = {e.run_id: e for e in load_results(root / "docs" / "results" / "reruns-2026-12-23" / "lunarlander-random")}
     old = {e.run_id: e for e in load_results(root / "docs" / "results" / "paper" / "lunarlander")}
-    assert len(new) == 48 and set(new) <= set(old)
-    assert {e.seed for e in new.values()} == {0, 1, 2} and {e.deletion for e in new.values()} == {"random"}
+    assert len(new) == 80 and set(new) <= set(old)
+    assert {e.seed for e in new.values()} == {0, 1, 2, 3, 4} and {e.deletion for e in new.values()} == {"random"}
     changed = [k for k in new if (new[k].gap_per_set, new[k].norm_per_set) != (old[k].gap_per_set, old[k].norm_per_set)]
     moved = [abs(new[k].gap - old[k].gap) for k in changed]
     moved_norm = [abs(new[k].norm_gap - old[k].norm_gap) for k in changed]
-    assert len(changed) == 28 and not any(new[k].estimator == "gru" for k in changed)
-    assert (f"{max(moved):.3f}", f"{statistics.median(moved):.3f}", f"{max(moved_norm):.3f}") == ("31.817", "10.034", "0.066")
+    assert len(changed) == 47 and not any(new[k].estimator == "gru" for k in changed)
+    assert (f"{max(moved):.3f}", f"{statistics.median(moved):.3f}", f"{max(moved_norm):.3f}") == ("31.817", "8.096", "0.066")
 
     def chosen(entries, gap: str) -> tuple[float, ...]:
         out = []
         for est in ("mlp-wide", "mlp-narrow", "lstm", "gru"):
-            means = {a: statistics.mean(getattr(e, gap) for e in entries if e.estimator == est and e.alpha == a)
+            means = {a: statistics.mean(getattr(e, gap) for e in entries
+                                        if e.estimator == est and e.alpha == a and e.seed in (0, 1, 2))
                      for a in (0.5, 0.8, 0.9)}
             out.append(min(means, key=means.get))
         return tuple(out)
 
-    same_seeds = [old[k] for k in new]
-    assert chosen(new.values(), "norm_gap") == chosen(same_seeds, "norm_gap") == (0.5, 0.9, 0.9, 0.5)
-    assert chosen(new.values(), "gap") == (0.9, 0.5, 0.9, 0.8) and chosen(same_seeds, "gap") == (0.8, 0.8, 0.9, 0.8)
+    same_runs = [old[k] for k in new]
+    assert chosen(new.values(), "norm_gap") == chosen(same_runs, "norm_gap") == (0.5, 0.9, 0.9, 0.5)
+    assert chosen(new.values(), "gap") == (0.9, 0.5, 0.9, 0.8) and chosen(same_runs, "gap") == (0.8, 0.8, 0.9, 0.8)
     doc = " ".join((root / "docs" / "results.md").read_text().split())
-    for quoted in ("28 of the 48 end with another gap", "31.817 (its median 10.034 among the 28)",
-                   "of its normalised gap 0.066", "all 12 GRU runs (and 8 others)",
+    for quoted in ("47 of the 80 end with another gap", "31.817 (its median 8.096 among the 47)",
+                   "of its normalised gap 0.066", "all 20 GRU runs (and 13 others)",
                    "(0.5, 0.9, 0.9, 0.5)", "(mlp-wide 0.8 to 0.9, mlp-narrow 0.8 to 0.5)"):
+        assert quoted in doc, quoted
+
+
+def test_docs_results_lunarlander_rerun_verdicts() -> None:
+    """docs/results.md's "Reruns": the held-out verdicts it quotes for the committed LunarLander
+    folder with the rerun random block in place of its own, alone and pooled with the committed
+    Pendulum, MountainCar and Acrobot folders, are the reports' own claim cells."""
+    from forgetful.experiments.report import report_markdown, seed_split
+
+    root = Path(__file__).resolve().parents[1]
+    paper = root / "docs" / "results" / "paper"
+    rerun = {e.run_id: e for e in load_results(root / "docs" / "results" / "reruns-2026-12-23" / "lunarlander-random")}
+    committed = load_results(paper / "lunarlander")
+    mixed = [rerun.get(e.run_id, e) for e in committed]
+    assert len(mixed) == 200 and sum(e.run_id in rerun for e in mixed) == 80
+
+    def claims(es) -> list[str]:
+        md = report_markdown(es, seed_split(es), "lstm", "rerun")
+        return [line for line in md.splitlines() if line.startswith("| deletion (best alpha")]
+
+    def cell(rows, est, text, verdict, n):
+        return any(f"gap of {est} against alpha = 1 (fixed-steps)" in r
+                   and f"| {text} over {n} environment(s) | {verdict}" in r for r in rows)
+
+    alone, before = claims(mixed), claims(committed)
+    for est, was, now in [("mlp-wide", ("-0.028 [-0.053, -0.003]", "contradicted"), "+0.002 [-0.000, +0.004]"),
+                          ("lstm", ("-0.048 [-0.066, -0.030]", "reproduced"), "+0.004 [-0.066, +0.074]")]:
+        assert cell(before, est, *was, 1) and cell(alone, est, now, "not detectable at this power", 1), est
+    pooled = mixed + [e for f in ("pendulum", "mountaincar", "acrobot") for e in load_results(paper / f)]
+    assert len(pooled) == 600
+    assert cell(claims(pooled), "lstm", "-0.055 [-0.126, +0.016]", "not detectable at this power", 3)
+    doc = " ".join((root / "docs" / "results.md").read_text().split())
+    for quoted in ("-0.028 [-0.053, -0.003]", "+0.002 [-0.000, +0.004]", "-0.048 [-0.066, -0.030]",
+                   "+0.004 [-0.066, +0.074]", "-0.055 [-0.126, +0.016]"):
         assert quoted in doc, quoted

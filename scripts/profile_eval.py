@@ -11,7 +11,7 @@ the evaluation sets' contexts (``sample_eval``). Each piece is timed by wrapping
 with a clock; the wrappers add about 1 us per call. Prints seconds and shares per piece, then
 the evaluation's ceiling: the time of the physics (LunarLander's ``b2World.Step``; elsewhere the
 environment's whole ``step``) and of the two networks alone, each piece less its clock's own cost
-(measured on an empty call), and the share of the evaluation's time that ceiling is.
+(measured on an empty call), and how many times that ceiling the evaluation takes.
 gymnasium environments only. Where ``make_vec`` steps the environment as one NumPy batch
 (Pendulum, Acrobot, MountainCar) or with lean copies (LunarLander), the same evaluation runs twice
 in the call, with those and with gymnasium's own copies, and the script prints the ratio of their
@@ -41,6 +41,10 @@ from forgetful.policy.shipped import shipped_policies  # noqa: E402
 from forgetful.policy.universal import UniversalPolicy  # noqa: E402
 from forgetful.rollout.worker import estimator_identity  # noqa: E402
 from forgetful.runtime.config import RunConfig  # noqa: E402
+
+
+#: the clock around LunarLander's physics, nested in the environment's step (its leading spaces say so)
+BOX2D = "  of which Box2D's b2World.Step"
 
 
 def main(env: str = "lunarlander", arch: str = "lstm", contexts: int = 100) -> None:
@@ -109,7 +113,7 @@ def _profile(env, arch, policy, feats, ctx, gymnasium_copies: bool, label: str):
     if spec.name == "lunarlander":  # the physics engine's share of the environment's step
         import Box2D
 
-        patch(Box2D.b2World, "Step", "  of which Box2D's b2World.Step")
+        patch(Box2D.b2World, "Step", BOX2D)
     prov = online.EstimatorProvider
     patch(prov, "estimate", "estimator (estimate)")
     patch(prov, "observe", "estimator (observe)")
@@ -139,7 +143,7 @@ def _profile(env, arch, policy, feats, ctx, gymnasium_copies: bool, label: str):
         print(f"  {name}: {s:.2f} s ({s / total:.0%})")
     rest = total - sum(v for k, v in clock.items() if not k.startswith(" "))  # nested pieces counted once
     print(f"  the rest (gymnasium's wrappers, the loop's bookkeeping): {rest:.2f} s ({rest / total:.0%})")
-    physics = "  of which Box2D's b2World.Step" if "  of which Box2D's b2World.Step" in clock else env_key
+    physics = BOX2D if BOX2D in clock else env_key
     floor = {k: max(clock[k] - calls[k] * per_call, 0.0)
              for k in (physics, "estimator (estimate)", "estimator (observe)", "policy (act)")}
     ceiling = sum(floor.values())

@@ -108,9 +108,9 @@ class _Recorder:
         self.resets.append(mask.copy())
         self.t[mask] = 0
 
-    def estimate(self, obs):
+    def estimate(self, obs, rows=None):
         assert np.all(self.t >= 0), "estimate before reset"
-        return self.c
+        return self.c if rows is None else self.c[rows]
 
     def observe(self, actions):
         assert actions.shape == (len(self.c), 1)
@@ -133,6 +133,48 @@ def test_provider_is_reset_at_every_episode_start(pend):
     assert all(p.steps_seen[-1] == 200 for p in made)  # pendulum episodes are 200 steps
     ref = evaluate_returns(pend, ctx, true_context_factory(spec, ("g", "l")), episodes=2, seed=0)
     np.testing.assert_allclose(out, ref)
+
+
+class _RowsSeen:
+    """The true context, recording which slots each ``estimate`` call asks for."""
+
+    def __init__(self, raw, spec, features):
+        self.c = normalise(spec, features, raw)
+        self.asked = []
+
+    def reset(self, mask, obs):
+        pass
+
+    def estimate(self, obs, rows=None):
+        self.asked.append(None if rows is None else np.array(rows))
+        return self.c if rows is None else self.c[rows]
+
+    def observe(self, actions):
+        pass
+
+
+def test_provider_is_asked_for_the_running_episodes_only():
+    from forgetful.policy.shipped import shipped_policies
+
+    feats = ("LINK_MASS_1", "LINK_LENGTH_1")
+    (folder,) = [d for e, _, d in shipped_policies() if e == "acrobot"]
+    pol = UniversalPolicy.load(folder)  # a trained swing-up: its episodes end at different steps
+    spec = get_spec("acrobot")
+    made = []
+
+    def factory(raw):
+        made.append(_RowsSeen(raw, spec, feats))
+        return made[-1]
+
+    ctx = sample_eval("acrobot", feats, n=6, seed=100)
+    out = evaluate_returns(pol, ctx, factory, episodes=2, seed=0)
+    (p,) = made
+    assert np.array_equal(p.asked[0], np.arange(12))
+    assert all(np.all(np.isin(b, a)) for a, b in zip(p.asked, p.asked[1:]))  # ended slots never come back
+    sizes = [len(r) for r in p.asked]
+    assert sizes[-1] < 12 and len(sizes) < 500, sizes  # some episodes ended before others, all before the limit
+    ref = evaluate_returns(pol, ctx, true_context_factory(spec, feats), episodes=2, seed=0)
+    np.testing.assert_array_equal(out, ref)
 
 
 def test_discrete_episodes_of_different_lengths():

@@ -46,11 +46,12 @@ def test_mlp_forward_refuses_what_it_cannot_run_exactly() -> None:
         fwd(torch.zeros(2, 2, 3))
 
 
-@pytest.mark.parametrize("algo", ["ddpg", "td3", "sac", "dqn"])
+@pytest.mark.parametrize("algo", ["ddpg", "td3", "sac", "dqn", "ppo"])
 def test_sb3_fast_path_acts_exactly_like_the_sb3_modules(algo: str) -> None:
     torch.manual_seed(1)
     obs_space = gym.spaces.Box(-np.inf, np.inf, (5,), np.float32)
-    act_space = gym.spaces.Discrete(3) if algo == "dqn" else gym.spaces.Box(-2.0, 2.0, (2,), np.float32)
+    discrete = algo in ("dqn", "ppo")
+    act_space = gym.spaces.Discrete(3) if discrete else gym.spaces.Box(-2.0, 2.0, (2,), np.float32)
     pk = {"net_arch": [32, 16], "activation": "tanh" if algo == "sac" else "relu"}
     policy = algos.build_policy(algo, obs_space, act_space, pk)
     manifest = {"hyperparameters": {"exploration_final_eps": 0.3, "action_noise_sigma": 0.2}}
@@ -65,9 +66,24 @@ def test_sb3_fast_path_acts_exactly_like_the_sb3_modules(algo: str) -> None:
         assert a.dtype == b.dtype and np.array_equal(a, b), (algo, det)
 
 
-def test_ppo_keeps_the_sb3_path() -> None:
+def test_discrete_ppo_fast_path_gives_the_distributions_probabilities_to_the_bit() -> None:
+    torch.manual_seed(4)
     space = gym.spaces.Box(-np.inf, np.inf, (4,), np.float32)
-    policy = algos.build_policy("ppo", space, gym.spaces.Discrete(2), {"net_arch": [8], "activation": "tanh"})
+    policy = algos.build_policy("ppo", space, gym.spaces.Discrete(5), {"net_arch": [8, 8], "activation": "tanh"})
+    fast = SB3Net("ppo", policy, {})._fast
+    assert fast is not None
+    rng = np.random.default_rng(1)
+    for n in (1, 2, 3, 7, 64, 300):  # the logits' scale spread wide, so some rows are nearly one-hot
+        x = torch.as_tensor((rng.normal(size=(n, 4)) * rng.uniform(0.1, 30)).astype(np.float32))
+        with torch.no_grad():
+            ref = policy.get_distribution(x).distribution.probs
+        assert torch.equal(fast(x), ref), n
+
+
+def test_continuous_ppo_keeps_the_sb3_path() -> None:
+    space = gym.spaces.Box(-np.inf, np.inf, (4,), np.float32)
+    acts = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    policy = algos.build_policy("ppo", space, acts, {"net_arch": [8], "activation": "tanh"})
     assert SB3Net("ppo", policy, {})._fast is None
 
 
@@ -88,3 +104,32 @@ def test_estimator_provider_fast_path_matches_the_module(arch: str) -> None:
         assert np.array_equal(fast.estimate(obs), slow.estimate(obs))
         fast.observe(acts)
         slow.observe(acts)
+
+
+@pytest.mark.parametrize("arch", ["mlp-narrow", "mlp-wide", "lstm", "gru"])
+def test_estimates_of_some_slots_are_those_of_the_whole_batch(arch: str) -> None:
+    """``estimate(obs, rows)`` (an evaluation's running episodes) gives those slots' rows of
+    ``estimate(obs)``, to the bit, down to a single row (padded to ``MIN_ROWS``), and carries the
+    recurrent state of exactly those slots on."""
+    torch.manual_seed(3)
+    layout = HistoryLayout(8, 4, 4, True)
+    model = build(EstimatorSpec(arch, layout.input_dim, 2))
+    n = 40
+    whole, some = EstimatorProvider(model, layout, n), EstimatorProvider(model, layout, n)
+    for p in (whole, some):
+        p.reset(np.ones(n, bool))
+    rng = np.random.default_rng(5)
+    rows = np.arange(n)
+    for t in range(12):  # the running slots shrink, as episodes end, to one
+        obs = rng.normal(size=(n, 8)).astype(np.float32)
+        ref = whole.estimate(obs)
+        got = some.estimate(obs, rows)
+        assert got.shape == (len(rows), 2)
+        assert np.array_equal(got, ref[rows]), (t, len(rows))
+        acts = rng.integers(4, size=n)
+        whole.observe(acts)
+        some.observe(acts)
+        rows = np.sort(rng.choice(rows, max(1, len(rows) * 2 // 3), replace=False))
+    if arch in ("lstm", "gru"):  # a slot that stopped early kept the state of its last estimate
+        assert not torch.equal(torch.as_tensor(whole._state[0] if arch == "lstm" else whole._state),
+                               torch.as_tensor(some._state[0] if arch == "lstm" else some._state))

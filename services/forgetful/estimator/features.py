@@ -87,9 +87,12 @@ class OnlineHistory:
     def reset(self, mask: np.ndarray) -> None:
         self._window[np.asarray(mask, bool)] = 0.0
 
-    def features(self, obs: np.ndarray) -> np.ndarray:
+    def features(self, obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """The inputs of every slot, or of the slots ``rows`` only; ``obs`` holds every slot's."""
         self._obs = np.asarray(obs, dtype=np.float32).reshape(self.n, self.layout.obs_dim)
-        return np.concatenate([self._window, self._obs], axis=1)
+        if rows is None:
+            return np.concatenate([self._window, self._obs], axis=1)
+        return np.concatenate([self._window[rows], self._obs[rows]], axis=1)
 
     def push(self, actions: np.ndarray) -> None:
         """Record (s_t, a_t) for every slot, s_t being the observation last given to :meth:`features`."""

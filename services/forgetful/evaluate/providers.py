@@ -2,8 +2,10 @@
 
 A provider serves N env slots at once. The evaluator calls ``reset(mask, obs)`` when the masked
 slots start a fresh episode (a recurrent estimator must zero its state for exactly those slots),
-``estimate(obs)`` before every action, and ``observe(actions)`` right after it. Every value in and
-out is a *normalised* context (value / feature norm), shape (N, F).
+``estimate(obs, rows)`` before every action, and ``observe(actions)`` right after it. Every value in
+and out is a *normalised* context (value / feature norm), shape (N, F); ``rows`` (sorted slot
+indices, or None for all) names the slots whose estimates are used (the episodes still running), and
+the provider returns those slots' estimates only, (len(rows), F).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from ..envs import EnvSpec, normalise
 class ContextProvider(Protocol):
     def reset(self, mask: np.ndarray, obs: np.ndarray) -> None: ...
 
-    def estimate(self, obs: np.ndarray) -> np.ndarray: ...
+    def estimate(self, obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray: ...
 
     def observe(self, actions: np.ndarray) -> None: ...
 
@@ -35,8 +37,8 @@ class TrueContext:
     def reset(self, mask: np.ndarray, obs: np.ndarray) -> None:
         pass
 
-    def estimate(self, obs: np.ndarray) -> np.ndarray:
-        return self._c
+    def estimate(self, obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        return self._c if rows is None else self._c[rows]
 
     def observe(self, actions: np.ndarray) -> None:
         pass

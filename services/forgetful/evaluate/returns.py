@@ -92,8 +92,10 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
     fresh episode (the provider's ``reset`` is called once, for all slots of the wave) and runs to
     termination or truncation; a slot that finished is no longer stepped (or, in a batch that is
     stepped whole - Brax, a NumPy batch - its results are ignored): the provider still sees
-    its last observation, and action 0, until the wave ends. ``provider_factory`` receives the
-    wave's raw contexts (N, F), N <= batch, and returns the provider for that wave.
+    its last observation, and action 0, until the wave ends, but is asked for the running
+    slots' estimates only (Brax, whose jitted policy keeps the batch's shape: every slot's).
+    ``provider_factory`` receives the wave's raw contexts (N, F), N <= batch, and returns the
+    provider for that wave.
     ``max_steps`` (optional) cuts every episode after that many steps (for quick checks).
     ``seed_ids`` (default ``0..M-1``) is the context index each row's reset seeds derive from.
     """
@@ -149,15 +151,16 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
             ret = np.zeros(n, dtype=np.float64)
             t = 0
             while active.any():
-                c = np.asarray(provider.estimate(obs[:k].copy()), dtype=np.float32)
-                if c.shape != (k, len(feats)):
-                    raise ForgetfulError(f"the context provider returned shape {c.shape}; expected ({k}, {len(feats)})")
+                # the provider estimates the running episodes' slots only (a jitted policy: all of them)
+                idx = np.arange(n) if fixed_shape else np.flatnonzero(active)
+                want = None if fixed_shape else idx
+                c = np.asarray(provider.estimate(obs[:k].copy(), want), dtype=np.float32)
+                if c.shape != (k if want is None else len(idx), len(feats)):
+                    raise ForgetfulError(f"the context provider returned shape {c.shape}; expected "
+                                         f"({k if want is None else len(idx)}, {len(feats)})")
                 if fixed_shape:
-                    idx = np.arange(n)
                     c = np.concatenate([c, np.repeat(c[:1], n - k, axis=0)])
-                else:
-                    idx = np.flatnonzero(active)
-                a_act = policy.act(obs[idx], c[idx], deterministic=True)
+                a_act = policy.act(obs[idx], c, deterministic=True)
                 actions = np.zeros((n,) + a_act.shape[1:], dtype=a_act.dtype)
                 actions[idx] = a_act
                 provider.observe(actions[:k].copy())

@@ -156,6 +156,9 @@ class SB3Net:
             out = self._fast(x)
             if self.algo == "dqn":
                 return self._dqn_actions(out.numpy(), deterministic, rng)
+            if self.algo == "ppo":  # discrete: the categorical distribution's probabilities
+                probs = out.numpy().astype(np.float64)
+                return probs.argmax(axis=1).astype(np.int64) if deterministic else _sample_categorical(probs, rng)
             if self.algo in ("ddpg", "td3"):
                 return self._ddpg_actions(out.numpy(), deterministic, rng)
             return self._sac_actions(out[0].numpy(), out[1].numpy(), deterministic, rng)
@@ -205,8 +208,10 @@ def _fast_forward(algo: str, policy: Any):
     """The network's output for a (N, D) float32 batch through :class:`~forgetful.inference.MLPForward`
     (bit-identical to the SB3 module), or None where the network is not a plain MLP on flat input.
 
-    DDPG/TD3: the actor's tanh output; DQN: the Q-values; SAC: ``(mean, clamped log_std)``. PPO keeps
-    SB3's distribution code.
+    DDPG/TD3: the actor's tanh output; DQN: the Q-values; SAC: ``(mean, clamped log_std)``; PPO with
+    discrete actions: the action probabilities, as ``torch.distributions.Categorical(logits=...)``
+    computes them (the logits less their log-sum-exp, then a softmax). PPO with continuous actions
+    keeps SB3's distribution code.
     """
     import torch
     import torch.nn.functional as F
@@ -214,6 +219,8 @@ def _fast_forward(algo: str, policy: Any):
 
     from ..inference import MLPForward
 
+    if algo == "ppo":
+        return _ppo_probs(policy)
     if algo in ("ddpg", "td3", "sac"):
         net = policy.actor
     elif algo == "dqn":
@@ -241,6 +248,32 @@ def _fast_forward(algo: str, policy: Any):
             return F.linear(h, mu.weight, mu.bias), torch.clamp(F.linear(h, ls.weight, ls.bias),
                                                                  LOG_STD_MIN, LOG_STD_MAX)
     return sac
+
+
+def _ppo_probs(policy: Any):
+    """A discrete PPO policy's action probabilities for a (N, D) float32 batch, bit-identical to
+    ``policy.get_distribution(x).distribution.probs``, or None where that is not a plain MLP."""
+    import torch
+    import torch.nn.functional as F
+    from stable_baselines3.common.distributions import CategoricalDistribution
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    from ..inference import MLPForward
+
+    if not isinstance(policy.action_dist, CategoricalDistribution) or \
+            not isinstance(policy.pi_features_extractor, FlattenExtractor) or \
+            not isinstance(policy.action_net, torch.nn.Linear):
+        return None
+    latent = MLPForward.of(policy.mlp_extractor.policy_net)
+    if latent is None:
+        return None
+    head = policy.action_net
+
+    def ppo(x):
+        with torch.inference_mode():
+            logits = F.linear(latent(x), head.weight, head.bias)
+            return F.softmax(logits - logits.logsumexp(dim=-1, keepdim=True), dim=-1)
+    return ppo
 
 
 def _sample_categorical(probs: np.ndarray, rng: np.random.Generator) -> np.ndarray:

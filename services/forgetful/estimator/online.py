@@ -71,8 +71,8 @@ class EstimatorProvider:
                 return y.numpy()
             if isinstance(self._state, tuple):
                 y, new = self.model.step(x, tuple(s[:, rows] for s in self._state))
-                for s, n in zip(self._state, new):
-                    s[:, rows] = n
+                for old, carried in zip(self._state, new):
+                    old[:, rows] = carried
             else:
                 y, new = self.model.step(x, self._state[:, rows])
                 self._state[:, rows] = new

@@ -152,12 +152,12 @@ def evaluate_returns(policy: ActingPolicy, contexts: ContextSet | np.ndarray,
             t = 0
             while active.any():
                 # the provider estimates the running episodes' slots only (a jitted policy: all of them)
-                idx = np.arange(n) if fixed_shape else np.flatnonzero(active)
-                want = None if fixed_shape else idx
-                c = np.asarray(provider.estimate(obs[:k].copy(), want), dtype=np.float32)
-                if c.shape != (k if want is None else len(idx), len(feats)):
-                    raise ForgetfulError(f"the context provider returned shape {c.shape}; expected "
-                                         f"({k if want is None else len(idx)}, {len(feats)})")
+                running = None if fixed_shape else np.flatnonzero(active)
+                idx = np.arange(n) if running is None else running
+                c = np.asarray(provider.estimate(obs[:k].copy(), running), dtype=np.float32)
+                expected = (k if running is None else len(running), len(feats))
+                if c.shape != expected:
+                    raise ForgetfulError(f"the context provider returned shape {c.shape}; expected {expected}")
                 if fixed_shape:
                     c = np.concatenate([c, np.repeat(c[:1], n - k, axis=0)])
                 a_act = policy.act(obs[idx], c, deterministic=True)

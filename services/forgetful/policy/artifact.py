@@ -102,6 +102,7 @@ def config_dict(cfg: Any) -> dict[str, Any]:
     d = asdict(cfg)
     d["out"] = str(d["out"])
     d["resume"] = None if d["resume"] is None else str(d["resume"])
+    d["init_from"] = None if d.get("init_from") is None else str(d["init_from"])
     if not isinstance(d["features"], str):
         d["features"] = list(d["features"])
     d.pop("command")

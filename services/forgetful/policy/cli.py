@@ -17,7 +17,8 @@ _FIELD = {"env": "env", "features": "features", "out": "out", "algo": "algo", "s
           "eval_episodes": "eval_episodes", "eval_sets": "n_eval_sets",
           "eval_set_size": "eval_set_size", "eval_max_steps": "eval_max_steps", "val_every": "val_every",
           "val_contexts": "val_contexts", "hp": "overrides", "baselines": "baselines", "threads": "threads",
-          "progress": "progress", "overwrite": "overwrite", "checkpoint_every": "checkpoint_every"}
+          "progress": "progress", "overwrite": "overwrite", "checkpoint_every": "checkpoint_every",
+          "init_from": "init_from"}
 
 
 def train_policy_cmd(
@@ -52,6 +53,9 @@ def train_policy_cmd(
     resume: Optional[Path] = typer.Option(
         None, "--resume", help="Continue the run that wrote this checkpoint folder to --steps (default: its "
                                "own); other flags, when given, must equal the checkpoint's."),
+    init_from: Optional[Path] = typer.Option(
+        None, "--init-from", help="Start from this PPO artifact's weights (a warm start: new optimiser, schedule "
+                                  "and step count; its weights compete in validation at step 0)."),
     hp: Optional[str] = typer.Option(None, "--hp", help='Hyperparameter overrides as JSON, e.g. \'{"n_envs": 4}\'.'),
     baselines: bool = typer.Option(True, "--baselines/--no-baselines",
                                    help="Also record default-context and random returns."),
@@ -75,7 +79,8 @@ def train_policy_cmd(
                   train_contexts=train_contexts, context_sampling=context_sampling,
                   eval_episodes=eval_episodes, eval_sets=eval_sets, eval_set_size=eval_set_size, eval_max_steps=eval_max_steps, val_every=val_every,
                   val_contexts=val_contexts, hp=overrides, baselines=baselines, threads=threads,
-                  progress=progress, overwrite=overwrite, checkpoint_every=checkpoint_every)
+                  progress=progress, overwrite=overwrite, checkpoint_every=checkpoint_every,
+                  init_from=init_from)
     command = shlex.join(["forgetful"] + sys.argv[1:])
     if resume is not None:
         given = {_FIELD[k]: v for k, v in values.items()

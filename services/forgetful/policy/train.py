@@ -26,6 +26,7 @@ from . import algos
 from .checkpoint import CheckpointError, read_checkpoint_meta
 from .artifact import MANIFEST_FORMAT, SB3Net, base_manifest, config_dict, package_versions
 from .normalize import ObsNormalizer, resolve_normalize
+from . import warmstart
 from .progress import progress_bar
 from .universal import UniversalPolicy
 
@@ -70,6 +71,9 @@ class PolicyConfig:
             (``None``: none; SB3 algorithms only). The last one is kept after the run.
         resume: a checkpoint folder to continue from; every setting except those in
             :data:`RESUME_MAY_CHANGE` must equal the checkpoint's.
+        init_from: a finished PPO artifact whose weights start this training (a warm start: a new
+            optimiser, schedule and step count; :mod:`forgetful.policy.warmstart`). Its weights also
+            compete in validation, at step 0.
     """
 
     env: str
@@ -96,6 +100,7 @@ class PolicyConfig:
     command: str | None = None
     checkpoint_every: int | None = None
     resume: Path | None = None
+    init_from: Path | None = None
 
 
 # What a resumed run may set differently from the run that wrote the checkpoint.
@@ -123,6 +128,8 @@ def _resolve(cfg: PolicyConfig) -> tuple[str, tuple[str, ...], str, int]:
     for name, v in (("--checkpoint-every", cfg.checkpoint_every), ("--val-every", cfg.val_every)):
         if v is not None and v <= 0:
             raise ForgetfulError(f"{name} must be a positive number of steps, got {v}")
+    if cfg.init_from is not None and algo in algos.BRAX_ALGOS:
+        raise ForgetfulError(f"--init-from {cfg.init_from}: warm starts exist for SB3 PPO, not {algo!r}")
     if cfg.checkpoint_every is not None and algo in algos.BRAX_ALGOS:
         raise ForgetfulError(f"--checkpoint-every {cfg.checkpoint_every}: resumable checkpoints exist for the "
                              f"SB3 algorithms ({', '.join(algos.SB3_ALGOS)}), not {algo!r}")
@@ -184,7 +191,9 @@ def train_policy(cfg: PolicyConfig) -> Path:
     env, feats, algo, steps = _resolve(cfg)
     resume = _check_resume(cfg, env, feats, algo, steps) if cfg.resume is not None else None
     if resume is None and algo in algos.SB3_ALGOS:
-        _sb3_hparams(env, algo, steps, dict(cfg.overrides))  # bad overrides are refused before --out is made
+        hp = _sb3_hparams(env, algo, steps, dict(cfg.overrides))  # bad overrides are refused before --out is made
+        if cfg.init_from is not None:
+            warmstart.check_init_from(cfg.init_from, env, feats, algo, hp["policy_kwargs"], hp.get("normalize"))
     out = _prepare_out(cfg)
     train_set = sample_train(env, feats, cfg.n_train_contexts, cfg.seed, cfg.context_sampling)
     if algo in algos.BRAX_ALGOS:
@@ -397,6 +406,12 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
         manifest["resume_commands"] = list(resume["resume_commands"]) + [cfg.command or "python: resume"]
         if ck_every is None:
             ck_every = resume["config"].get("checkpoint_every")
+    elif cfg.init_from is not None:
+        init_manifest = warmstart.check_init_from(cfg.init_from, env, feats, algo, pk, normalize)
+        warmstart.load_into(model.policy, cfg.init_from)
+        validator(model.policy, 0)  # the starting weights compete too
+    if cfg.init_from is not None:  # a resumed warm start records the start it was checked against
+        manifest["init_from"] = resume.get("init_from") if resume else warmstart.provenance(cfg.init_from, init_manifest)
     start_step = int(model.num_timesteps)
     t0 = time.perf_counter()
 
@@ -416,7 +431,8 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
                 "steps_requested": steps, "hyperparameters": recorded, "val_every_used": every,
                 "config": config, "counters": dict(counters), "validation": vdata,
                 "parts": parts + [part()], "algorithm_state": data, "versions": package_versions(),
-                "command": manifest["command"], "resume_commands": manifest.get("resume_commands", [])}
+                "command": manifest["command"], "resume_commands": manifest.get("resume_commands", []),
+                "init_from": manifest.get("init_from")}
         ck.write_checkpoint(ck_dir, meta, tensors)
 
     class _Cb(BaseCallback):

@@ -15,6 +15,7 @@ from safetensors.torch import load_file
 
 from forgetful.policy import PolicyConfig, shipped_policy_dir, train_policy
 from forgetful.policy.train import config_from_checkpoint
+from test_policy_checkpoint import _assert_same_end, _snapshot, _Stop, _stop_after_first_checkpoint
 
 FORGETFUL = str(Path(sys.executable).with_name("forgetful"))
 SMALL_NET = {"net_arch": [32, 32], "activation": "tanh"}
@@ -76,8 +77,6 @@ def test_a_warm_start_trains_from_there(tmp_path, an_artifact):
 
 
 def test_a_stopped_warm_start_resumes_as_if_never_stopped(tmp_path, monkeypatch, an_artifact):
-    from test_policy_checkpoint import _assert_same_end, _Stop, _stop_after_first_checkpoint
-
     common = dict(algo="ppo", steps=192, seed=4, overrides=HP, val_every=64, checkpoint_every=64,
                   init_from=an_artifact, **TINY_EVAL)
     full = train_policy(PolicyConfig(*ACRO, tmp_path / "full", **common))
@@ -89,11 +88,6 @@ def test_a_stopped_warm_start_resumes_as_if_never_stopped(tmp_path, monkeypatch,
     _assert_same_end(full, part)
     mf, mp_ = (json.loads((d / "manifest.json").read_text()) for d in (full, part))
     assert mf["init_from"] == mp_["init_from"] and mf["checkpoint"]["history"] == mp_["checkpoint"]["history"]
-
-
-def _snapshot(folder: Path) -> dict:
-    return {p.relative_to(folder).as_posix(): (p.stat().st_mtime_ns, p.read_bytes())
-            for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def test_bad_init_from_is_one_line_exit_2_and_writes_nothing(tmp_path, an_artifact):

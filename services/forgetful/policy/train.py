@@ -22,11 +22,10 @@ import numpy as np
 
 from ..envs import (TRAIN_SAMPLING, ContextSet, get_spec, make, sample_eval_sets, sample_train, save_contexts)
 from ..errors import ForgetfulError
-from . import algos
+from . import algos, warmstart
 from .checkpoint import CheckpointError, read_checkpoint_meta
 from .artifact import MANIFEST_FORMAT, SB3Net, base_manifest, config_dict, package_versions
 from .normalize import ObsNormalizer, resolve_normalize
-from . import warmstart
 from .progress import progress_bar
 from .universal import UniversalPolicy
 
@@ -411,7 +410,8 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
         warmstart.load_into(model.policy, cfg.init_from)
         validator(model.policy, 0)  # the starting weights compete too
     if cfg.init_from is not None:  # a resumed warm start records the start it was checked against
-        manifest["init_from"] = resume.get("init_from") if resume else warmstart.provenance(cfg.init_from, init_manifest)
+        manifest["init_from"] = (resume.get("init_from") if resume
+                                 else warmstart.provenance(cfg.init_from, init_manifest))
     start_step = int(model.num_timesteps)
     t0 = time.perf_counter()
 

@@ -323,3 +323,36 @@ def test_lander_rest_probe_sets_the_real_lander_down_and_reports_its_outcome() -
     assert kind in ("slid out", "hull down") and 0 < steps < probe.STEPS
     kind, steps = probe.rest_outcome(0.0, -10.0)
     assert kind == "rest" and steps < probe.STEPS
+
+
+def test_paired_policies_script_agrees_with_the_stored_tables() -> None:
+    """scripts/paired_policies.py (docs/policies.md, "Warm starts from the 10M lander") on the shipped
+    lander and the seed-1 lander: its figures are the stored tables' (each share is the stored
+    summary's, the mean difference is that of the stored J* means, and the change in share is the
+    discordant contexts' balance); artifacts of other evaluation contexts are refused with one line."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    script = str(root / "scripts" / "paired_policies.py")
+    shipped = root / "services" / "forgetful" / "policies" / "lunarlander-GRAVITY_X+GRAVITY_Y"
+    seed1 = root / "policy-attempts" / "lunarlander-GRAVITY_X+GRAVITY_Y-ppo-1.2m-seed1"
+    run = subprocess.run([sys.executable, script, str(shipped), str(seed1)], capture_output=True, text=True,
+                         check=True, timeout=60)
+    out = json.loads(run.stdout)
+    a, b = (json.loads((d / "j_star.json").read_text())["summary"] for d in (shipped, seed1))
+    assert out["contexts"] == 500
+    assert out["share_before"] == round(a["value_of_information"]["share_j_star_beats_default"], 3)
+    assert out["share_after"] == round(b["value_of_information"]["share_j_star_beats_default"], 3)
+    assert out["j_star_difference"] == pytest.approx(b["j_star"] - a["j_star"], abs=0.01)
+    assert out["ci95"][0] < out["j_star_difference"] < out["ci95"][1]
+    assert (out["won_only_after"] - out["won_only_before"]) / 500 == pytest.approx(
+        out["share_after"] - out["share_before"], abs=1e-3)
+    assert 0 < out["mcnemar_p"] <= 1
+    bad = subprocess.run([sys.executable, script, str(shipped), str(root / "services" / "forgetful" / "policies" /
+                                                                     "pendulum-g+l")],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and "different evaluation contexts" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1

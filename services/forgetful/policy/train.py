@@ -189,10 +189,11 @@ def train_policy(cfg: PolicyConfig) -> Path:
             raise CheckpointError(f"--resume {cfg.resume} is a checkpoint of environment {ck_env!r}, not {cfg.env!r}")
     env, feats, algo, steps = _resolve(cfg)
     resume = _check_resume(cfg, env, feats, algo, steps) if cfg.resume is not None else None
+    init = None  # the --init-from artifact's manifest, checked against this run's network
     if resume is None and algo in algos.SB3_ALGOS:
         hp = _sb3_hparams(env, algo, steps, dict(cfg.overrides))  # bad overrides are refused before --out is made
         if cfg.init_from is not None:
-            warmstart.check_init_from(cfg.init_from, env, feats, algo, hp["policy_kwargs"], hp.get("normalize"))
+            init = warmstart.check_init_from(cfg.init_from, env, feats, algo, hp["policy_kwargs"], hp.get("normalize"))
     out = _prepare_out(cfg)
     train_set = sample_train(env, feats, cfg.n_train_contexts, cfg.seed, cfg.context_sampling)
     if algo in algos.BRAX_ALGOS:
@@ -200,7 +201,7 @@ def train_policy(cfg: PolicyConfig) -> Path:
 
         manifest = train_brax(cfg, env, feats, algo, steps, train_set, out)
     else:
-        manifest = _train_sb3(cfg, env, feats, algo, steps, train_set, out, resume)
+        manifest = _train_sb3(cfg, env, feats, algo, steps, train_set, out, resume, init)
     save_contexts(out / "train_contexts.json", train_set)
     save_contexts(out / "eval_contexts.json", sample_eval_sets(env, feats, cfg.n_eval_sets, cfg.eval_set_size))
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
@@ -329,7 +330,8 @@ class _Validator:
 
 
 def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, steps: int,
-               train_set: ContextSet, out: Path, resume: dict[str, Any] | None = None) -> dict[str, Any]:
+               train_set: ContextSet, out: Path, resume: dict[str, Any] | None = None,
+               init: dict[str, Any] | None = None) -> dict[str, Any]:
     import torch
     from safetensors.torch import save_file
     from stable_baselines3.common.callbacks import BaseCallback
@@ -405,13 +407,12 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
         manifest["resume_commands"] = list(resume["resume_commands"]) + [cfg.command or "python: resume"]
         if ck_every is None:
             ck_every = resume["config"].get("checkpoint_every")
-    elif cfg.init_from is not None:
-        init_manifest = warmstart.check_init_from(cfg.init_from, env, feats, algo, pk, normalize)
+    elif init is not None:
         warmstart.load_into(model.policy, cfg.init_from)
         validator(model.policy, 0)  # the starting weights compete too
     if cfg.init_from is not None:  # a resumed warm start records the start it was checked against
         manifest["init_from"] = (resume.get("init_from") if resume
-                                 else warmstart.provenance(cfg.init_from, init_manifest))
+                                 else warmstart.provenance(cfg.init_from, init))
     start_step = int(model.num_timesteps)
     t0 = time.perf_counter()
 

@@ -203,5 +203,23 @@ def test_uniform_training_contexts_are_drawn_like_the_evaluation_sets() -> None:
             assert np.all(np.abs(u.values[:, j] - ft.default) <= 0.5 * ft.spread + 1e-12)
     gx = E.sample_train("lunarlander", "GRAVITY_X", 2000, seed=0, sampling="uniform").values[:, 0]
     assert 0.35 < np.mean(np.abs(gx) >= 3) < 0.45  # 40% of a uniform [-5, 5]; the normal gives about 23%
-    with pytest.raises(E.ContextError, match="unknown context sampling 'evaluation'; valid: authors, uniform"):
+    with pytest.raises(E.ContextError, match="unknown context sampling 'evaluation'; valid: authors, uniform, edges"):
         E.sample_train("pendulum", "g", sampling="evaluation")
+
+
+def test_edge_training_contexts_hold_the_ends_of_the_evaluation_range_more_often() -> None:
+    # the arcsine density over the evaluation range: inside it, seeded, and its outer fifth at each
+    # end holds 1 - (2 / pi) asin(0.6) = 59.0% of the draws (a uniform: 40%)
+    for name, spec in E.REGISTRY.items():
+        feats = spec.feature_names
+        e = E.sample_train(name, feats, 200, seed=7, sampling="edges")
+        assert e.kind == "train" and e.seed == 7 and e.values.shape == (200, len(feats))
+        assert np.array_equal(e.values, E.sample_train(name, feats, 200, seed=7, sampling="edges").values)
+        assert not np.array_equal(e.values, E.sample_train(name, feats, 200, seed=8, sampling="edges").values)
+        for j, f in enumerate(feats):
+            ft = spec.feature(f)
+            assert np.all(np.abs(e.values[:, j] - ft.default) <= 0.5 * ft.spread + 1e-12)
+    gx = E.sample_train("lunarlander", "GRAVITY_X", 4000, seed=0, sampling="edges").values[:, 0]
+    expected = 1 - 2 / np.pi * np.arcsin(0.6)
+    assert abs(np.mean(np.abs(gx) >= 3) - expected) < 0.03  # 4,000 draws: standard error 0.008
+    assert 0.45 < np.mean(gx > 0) < 0.55

@@ -370,7 +370,7 @@ def test_context_sampling_uniform_trains_and_validates_on_uniform_contexts(tmp_p
 
 
 def test_bad_context_sampling_and_schedules_are_refused(tmp_path):
-    with pytest.raises(ForgetfulError, match="--context-sampling 'normal' is not one of authors, uniform"):
+    with pytest.raises(ForgetfulError, match="--context-sampling 'normal' is not one of authors, uniform, edges"):
         train_policy(PolicyConfig(*ACROBOT, tmp_path / "x", steps=10, context_sampling="normal"))
     for value, msg in (("lin_fast", "learning_rate='lin_fast': a schedule is written lin_<start>"),
                        ("exp_1e-3", "learning_rate='exp_1e-3': a schedule is written lin_<start>"),
@@ -382,5 +382,5 @@ def test_bad_context_sampling_and_schedules_are_refused(tmp_path):
                         str(tmp_path / "y"), "--context-sampling", "wide"], capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
-        "error: --context-sampling 'wide' is not one of authors, uniform"]
+        "error: --context-sampling 'wide' is not one of authors, uniform, edges"]
     assert not (tmp_path / "y").exists()

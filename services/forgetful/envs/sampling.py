@@ -11,7 +11,10 @@ evaluation draws ``Uniform(-5, 5)``. Every draw is clipped to the feature's boun
 
 A policy may instead be trained on contexts drawn like the evaluation's (``sampling="uniform"`` of
 :func:`sample_train`: uniform over the evaluation range, from the training seeds, never the
-evaluation seeds), which holds the edges of that range as often as the evaluation does.
+evaluation seeds), which holds the edges of that range as often as the evaluation does, or
+(``sampling="edges"``) over the same range with the arcsine density, Beta(0.5, 0.5) per feature,
+which holds the edges more often than the evaluation does: the outer fifth at each end of a feature's
+range (LunarLander's ``|GRAVITY_X| >= 3``) has 59% of the draws against 40% under the uniform.
 """
 
 from __future__ import annotations
@@ -27,8 +30,8 @@ from .registry import ContextError, EnvSpec, get_spec
 
 TRAIN_CONTEXTS = 300
 #: how training (and validation) contexts may be drawn: the reference's normal around the default,
-#: or uniform over the evaluation range
-TRAIN_SAMPLING = ("authors", "uniform")
+#: uniform over the evaluation range, or the arcsine density over it (more draws near its edges)
+TRAIN_SAMPLING = ("authors", "uniform", "edges")
 EVAL_SETS = 5
 EVAL_SET_SIZE = 100
 EVAL_SEEDS = tuple(range(100, 105))
@@ -81,7 +84,8 @@ def _clip(spec: EnvSpec, features: Sequence[str], vals: np.ndarray) -> np.ndarra
 def sample_train(env: str, features: Sequence[str] | str, n: int = TRAIN_CONTEXTS, seed: int = 0,
                  sampling: str = "authors") -> ContextSet:
     """``n`` training contexts, reproducible from ``seed``: the reference's normal around the
-    default (``sampling="authors"``) or uniform over the evaluation range (``"uniform"``)."""
+    default (``sampling="authors"``), uniform over the evaluation range (``"uniform"``) or the
+    arcsine density over that range (``"edges"``)."""
     if sampling not in TRAIN_SAMPLING:
         raise ContextError(f"unknown context sampling {sampling!r}; valid: {', '.join(TRAIN_SAMPLING)}")
     spec = get_spec(env)
@@ -90,6 +94,8 @@ def sample_train(env: str, features: Sequence[str] | str, n: int = TRAIN_CONTEXT
         raise ContextError(f"number of training contexts must be positive, got {n}")
     if sampling == "uniform":
         return ContextSet(spec.name, feats, _uniform(spec, feats, n, seed), seed, "train")
+    if sampling == "edges":
+        return ContextSet(spec.name, feats, _edges(spec, feats, n, seed), seed, "train")
     rng = np.random.default_rng(seed)
     cols = []
     for f in feats:
@@ -109,6 +115,17 @@ def _uniform(spec: EnvSpec, feats: Sequence[str], n: int, seed: int) -> np.ndarr
     for f in feats:
         ft = spec.feature(f)
         cols.append(rng.uniform(ft.default - 0.5 * ft.spread, ft.default + 0.5 * ft.spread, size=n))
+    return _clip(spec, feats, np.stack(cols, axis=1))
+
+
+def _edges(spec: EnvSpec, feats: Sequence[str], n: int, seed: int) -> np.ndarray:
+    """``n`` draws over ``[d - 0.5 s, d + 0.5 s]`` per feature with the arcsine density
+    (Beta(0.5, 0.5) scaled to the range), clipped to its bounds."""
+    rng = np.random.default_rng(seed)
+    cols = []
+    for f in feats:
+        ft = spec.feature(f)
+        cols.append(ft.default - 0.5 * ft.spread + ft.spread * rng.beta(0.5, 0.5, size=n))
     return _clip(spec, feats, np.stack(cols, axis=1))
 
 

@@ -35,8 +35,9 @@ def train_policy_cmd(
     train_contexts: int = typer.Option(300, "--train-contexts", help="Number of training contexts."),
     context_sampling: str = typer.Option(
         "authors", "--context-sampling", help="How training and validation contexts are drawn: authors (the "
-                                             "reference's normal around the default) or uniform (over the "
-                                             "evaluation range)."),
+                                             "reference's normal around the default), uniform (over the "
+                                             "evaluation range) or edges (over that range, more often "
+                                             "near its ends: the arcsine density)."),
     eval_episodes: int = typer.Option(10, "--eval-episodes", help="Episodes per evaluation context for J*."),
     eval_sets: int = typer.Option(5, "--eval-sets", help="Evaluation sets (seeds 100, 101, ...)."),
     eval_set_size: int = typer.Option(100, "--eval-set-size", help="Contexts per evaluation set."),

@@ -47,8 +47,9 @@ class PolicyConfig:
         seed: seeds the training contexts, the networks, the env copies and the context draws.
         n_train_contexts: how many training contexts are sampled (300 as in the reference).
         context_sampling: how the training and validation contexts are drawn: ``"authors"`` (the
-            reference's normal around the default) or ``"uniform"`` (uniform over the evaluation
-            range, from the training seeds); see :func:`forgetful.envs.sample_train`.
+            reference's normal around the default), ``"uniform"`` (uniform over the evaluation
+            range, from the training seeds) or ``"edges"`` (the arcsine density over that range);
+            see :func:`forgetful.envs.sample_train`.
         val_every: steps between validation evaluations (best weights kept); ``None`` means about 20
             per run. (Called ``checkpoint_every`` before resumable checkpoints existed.)
         val_contexts: validation contexts per evaluation.

@@ -108,25 +108,24 @@ def sample_train(env: str, features: Sequence[str] | str, n: int = TRAIN_CONTEXT
     return ContextSet(spec.name, feats, vals, seed, "train")
 
 
-def _uniform(spec: EnvSpec, feats: Sequence[str], n: int, seed: int) -> np.ndarray:
-    """``n`` draws uniform over ``[d - 0.5 s, d + 0.5 s]`` per feature, clipped to its bounds."""
+def _over_range(spec: EnvSpec, feats: Sequence[str], n: int, seed: int, draw) -> np.ndarray:
+    """``n`` draws over ``[d - 0.5 s, d + 0.5 s]`` per feature, ``draw(rng, feature, n)`` each,
+    feature after feature from one generator, clipped to the features' bounds."""
     rng = np.random.default_rng(seed)
-    cols = []
-    for f in feats:
-        ft = spec.feature(f)
-        cols.append(rng.uniform(ft.default - 0.5 * ft.spread, ft.default + 0.5 * ft.spread, size=n))
+    cols = [draw(rng, spec.feature(f), n) for f in feats]
     return _clip(spec, feats, np.stack(cols, axis=1))
+
+
+def _uniform(spec: EnvSpec, feats: Sequence[str], n: int, seed: int) -> np.ndarray:
+    """Uniform over the evaluation range (the evaluation sets' own sampler)."""
+    return _over_range(spec, feats, n, seed, lambda rng, ft, k: rng.uniform(
+        ft.default - 0.5 * ft.spread, ft.default + 0.5 * ft.spread, size=k))
 
 
 def _edges(spec: EnvSpec, feats: Sequence[str], n: int, seed: int) -> np.ndarray:
-    """``n`` draws over ``[d - 0.5 s, d + 0.5 s]`` per feature with the arcsine density
-    (Beta(0.5, 0.5) scaled to the range), clipped to its bounds."""
-    rng = np.random.default_rng(seed)
-    cols = []
-    for f in feats:
-        ft = spec.feature(f)
-        cols.append(ft.default - 0.5 * ft.spread + ft.spread * rng.beta(0.5, 0.5, size=n))
-    return _clip(spec, feats, np.stack(cols, axis=1))
+    """The arcsine density over the evaluation range: Beta(0.5, 0.5) scaled to it."""
+    return _over_range(spec, feats, n, seed, lambda rng, ft, k: (
+        ft.default - 0.5 * ft.spread + ft.spread * rng.beta(0.5, 0.5, size=k)))
 
 
 def sample_eval(env: str, features: Sequence[str] | str, n: int = EVAL_SET_SIZE, seed: int = 100) -> ContextSet:

@@ -216,6 +216,7 @@ def test_edge_training_contexts_hold_the_ends_of_the_evaluation_range_more_often
         assert e.kind == "train" and e.seed == 7 and e.values.shape == (200, len(feats))
         assert np.array_equal(e.values, E.sample_train(name, feats, 200, seed=7, sampling="edges").values)
         assert not np.array_equal(e.values, E.sample_train(name, feats, 200, seed=8, sampling="edges").values)
+        assert not np.array_equal(e.values, E.sample_train(name, feats, 200, seed=7, sampling="uniform").values)
         for j, f in enumerate(feats):
             ft = spec.feature(f)
             assert np.all(np.abs(e.values[:, j] - ft.default) <= 0.5 * ft.spread + 1e-12)

@@ -356,3 +356,41 @@ def test_paired_policies_script_agrees_with_the_stored_tables() -> None:
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and "different evaluation contexts" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_near_zero_contexts_script_agrees_with_the_stored_tables() -> None:
+    """scripts/near_zero_contexts.py (docs/policies.md, "LunarLander: where the landers fail") on the
+    three 1.2M landers: each count of |J*| < 10 is the stored table's, the contexts below it for
+    some lander are counted once, and every context it names as under 10 for all is so in each table;
+    artifacts of other evaluation contexts are refused with one line."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+
+    root = Path(__file__).resolve().parents[1]
+    script = str(root / "scripts" / "near_zero_contexts.py")
+    landers = [root / "services" / "forgetful" / "policies" / "lunarlander-GRAVITY_X+GRAVITY_Y",
+               *(root / "policy-attempts" / f"lunarlander-GRAVITY_X+GRAVITY_Y-ppo-1.2m-seed{s}" for s in (1, 2))]
+    run = subprocess.run([sys.executable, script, *map(str, landers)], capture_output=True, text=True, check=True,
+                         timeout=60)
+    out = json.loads(run.stdout)
+    j = np.stack([np.ravel(json.loads((d / "j_star.json").read_text())["j_star"]) for d in landers])
+    assert out["contexts"] == 500 and list(out["below"].values()) == [int(n) for n in (np.abs(j) < 10).sum(1)]
+    assert out["below_for_any"] == int((np.abs(j) < 10).any(0).sum()) == sum(out["below_for_how_many"].values())
+    assert max(out["below"].values()) <= out["below_for_any"] <= sum(out["below"].values())
+    n_every = out["under_threshold_for_every"]
+    assert n_every == len(out["those_contexts"]["best_j_star"]) > 0
+    assert all(b <= 10 for b in out["those_contexts"]["best_j_star"])  # below 10, rounded to 0.1
+    lo, hi = out["those_contexts"]["abs_feature_ranges"]["GRAVITY_X"]
+    assert 0 <= lo <= hi <= 5
+    looser = json.loads(subprocess.run([sys.executable, script, "--threshold", "50", *map(str, landers)],
+                                       capture_output=True, text=True, check=True, timeout=60).stdout)
+    assert looser["below_for_any"] >= out["below_for_any"] and looser["under_threshold_for_every"] >= n_every
+    bad = subprocess.run([sys.executable, script, str(landers[0]),
+                          str(root / "services" / "forgetful" / "policies" / "pendulum-g+l")],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and "different evaluation contexts" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1

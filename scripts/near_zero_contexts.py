@@ -8,9 +8,10 @@ The artifacts of a task score J* on the same evaluation contexts (the sets of se
 object: for each artifact the number of contexts with |J*| < threshold; how many distinct contexts
 are below it for at least one artifact, and for how many artifacts each of those is; and the
 contexts where every artifact's J* is below the threshold (J* < threshold, so crashes count too),
-with the range of their features (and of their magnitudes) and the best J* any artifact reached there. A set of contexts
-that no artifact lands tells of a task too hard there; contexts that change from artifact to artifact
-tell of J* crossing zero. Reads only the stored tables; runs nothing.
+with the range of their features and of their magnitudes, and the best J* any artifact reached
+there. A set of contexts that no artifact lands tells of a task too hard there; contexts that
+change from artifact to artifact tell of J* crossing zero. Reads only the stored tables; runs
+nothing.
 """
 
 from __future__ import annotations

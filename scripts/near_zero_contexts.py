@@ -21,16 +21,18 @@ import json
 from pathlib import Path
 
 import numpy as np
+from paired_policies import tables  # this folder's script: an artifact's stored J* and contexts
 
 
 def near_zero(folders: list[Path], threshold: float = 10.0) -> dict:
-    sets = [json.loads((f / "eval_contexts.json").read_text()) for f in folders]
-    for f, s in zip(folders[1:], sets[1:]):
-        if s != sets[0]:
+    stored = [tables(f) for f in folders]
+    sets = stored[0][2]
+    for f, (_, _, other) in zip(folders[1:], stored[1:]):
+        if other != sets:
             raise SystemExit(f"{folders[0]} and {f} were scored on different evaluation contexts")
-    features = sets[0][0]["features"]
-    x = np.concatenate([np.asarray(s["values"], dtype=float) for s in sets[0]])
-    j = np.stack([np.ravel(json.loads((f / "j_star.json").read_text())["j_star"]) for f in folders])
+    features = sets[0]["features"]
+    x = np.concatenate([np.asarray(s["values"], dtype=float) for s in sets])
+    j = np.stack([js for js, _, _ in stored])
     low = np.abs(j) < threshold
     times = low.sum(axis=0)
     every = np.all(j < threshold, axis=0)

@@ -22,15 +22,15 @@ import numpy as np
 from scipy import stats
 
 
-def _tables(folder: Path) -> tuple[np.ndarray, np.ndarray, list]:
+def tables(folder: Path) -> tuple[np.ndarray, np.ndarray, list]:
     j = json.loads((folder / "j_star.json").read_text())
     sets = json.loads((folder / "eval_contexts.json").read_text())
     return np.ravel(j["j_star"]), np.ravel(j["j_default"]), sets
 
 
 def paired(before: Path, after: Path) -> dict:
-    ja, da, sa = _tables(before)
-    jb, db, sb = _tables(after)
+    ja, da, sa = tables(before)
+    jb, db, sb = tables(after)
     if sa != sb:
         raise SystemExit(f"{before} and {after} were scored on different evaluation contexts")
     d = jb - ja

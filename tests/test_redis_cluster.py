@@ -33,13 +33,15 @@ PASSWORD = os.urandom(16).hex()
 RUN_TIMEOUT_S = 420
 
 
-def _free_port_pair() -> int:
-    """A loopback port P with P + 10000 (its cluster bus port) free too."""
+def _free_port_pair(taken: set[int]) -> int:
+    """A loopback port P with P + 10000 (its cluster bus port) free too, neither of them in
+    ``taken``: a node started a moment ago may not have bound its port yet, so the kernel can hand
+    the same free port out twice."""
     for _ in range(200):
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
-        if port + 10000 > 65535:
+        if port + 10000 > 65535 or {port, port + 10000} & taken:
             continue
         try:
             with socket.socket() as s:
@@ -57,8 +59,10 @@ class Cluster:
         self.root = root
         self.ports: list[int] = []
         self.procs: dict[int, subprocess.Popen] = {}
+        taken: set[int] = set()
         for i in range(6):
-            port = _free_port_pair()
+            port = _free_port_pair(taken)
+            taken |= {port, port + 10000}
             d = root / f"n{port}"
             d.mkdir()
             self.ports.append(port)

@@ -1,4 +1,5 @@
-"""``forgetful train-policy``: flag parsing only; the work is :func:`forgetful.policy.train_policy`."""
+"""``forgetful train-policy`` and ``forgetful policy check|mirror``: flag parsing only; the work is
+:func:`forgetful.policy.train_policy`, :mod:`forgetful.policy.value` and :mod:`forgetful.policy.mirror`."""
 
 from __future__ import annotations
 
@@ -131,5 +132,30 @@ def policy_check_cmd(
         raise typer.Exit(1)
 
 
+def policy_mirror_cmd(
+    source: Path = typer.Argument(..., help="The policy artifact folder to mirror (LunarLander, GRAVITY_X varied)."),
+    out: Path = typer.Option(..., "--out", help="Artifact folder to write."),
+    keep: Optional[str] = typer.Option(None, "--keep", help="negative or positive: the side of the feature "
+                                                            "acted on as it is (default: the one with the "
+                                                            "higher mean return on the choice contexts)."),
+    choice_contexts: int = typer.Option(200, "--choice-contexts",
+                                        help="Held-out contexts (uniform over the evaluation range) the side is "
+                                             "chosen on."),
+    choice_episodes: int = typer.Option(5, "--choice-episodes", help="Episodes per choice context."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the choice contexts and episodes (offset by 20,000)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing artifact in --out."),
+) -> None:
+    """Write a mirrored copy of an artifact: one side of the feature's range acted on as it is, the
+    other through the task's reflection; the side with the higher mean return on held-out contexts
+    is kept. Then J* and the baselines are computed as the source's were."""
+    from .mirror import mirror_artifact
+
+    block = mirror_artifact(source, out, keep, choice_contexts, choice_episodes, seed, overwrite)
+    summary = json.loads((out / "j_star.json").read_text()).get("summary", {})
+    typer.echo(json.dumps({"out": str(out), "kept": block["kept"], "choice_mean_return": block["choice"]["mean_return"],
+                           **summary}))
+
+
 policy_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Inspect universal-policy artifacts.")
 policy_app.command("check")(policy_check_cmd)
+policy_app.command("mirror")(policy_mirror_cmd)

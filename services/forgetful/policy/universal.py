@@ -21,6 +21,7 @@ from . import algos
 from .artifact import (MANIFEST_FORMAT, PolicyArtifactError, SB3Net, load_net, read_manifest,  # noqa: F401
                        sb3_from_state)
 from .augment import augment
+from .mirror import from_manifest as _mirror_of
 
 
 class UniversalPolicy:
@@ -34,11 +35,14 @@ class UniversalPolicy:
         discrete: whether actions are integers.
         obs_normalizer: the frozen observation statistics of a policy trained with ``normalize``
             (:class:`~forgetful.policy.normalize.ObsNormalizer`), else ``None``.
+        mirror: the manifest's :class:`~forgetful.policy.mirror.Mirror` (one side of a feature's
+            range acted through the task's reflection), else ``None``.
 
     Invariant: ``act`` sees the *normalised* context (value / feature norm) and the raw state and
     builds ``[context, state]`` itself, so callers never lay out the observation by hand; the
-    network applies the training's observation statistics (if any) to that row, so every caller
-    (J*, validation, evaluation, rollout actors) sees the same policy.
+    network applies the training's observation statistics (if any) to that row, and a mirrored
+    artifact's reflection is applied here too, so every caller (J*, validation, evaluation, rollout
+    actors) sees the same policy.
     """
 
     def __init__(self, manifest: dict[str, Any], net: Any, directory: Path | None = None):
@@ -53,6 +57,7 @@ class UniversalPolicy:
         self.state_dim = int(manifest["observation"]["state_dim"])
         self.spec = get_spec(self.env)
         self.obs_normalizer = getattr(net, "obs_norm", None)
+        self.mirror = _mirror_of(manifest)
 
     # -- loading ---------------------------------------------------------------------------------
     @classmethod
@@ -100,7 +105,8 @@ class UniversalPolicy:
         a seeded generator reproduces them: discrete PPO samples its action probabilities, DQN is
         epsilon-greedy with its final exploration rate, DDPG/TD3 add Gaussian noise of
         ``0.1 * (high - low) / 2``, PPO/SAC sample their Gaussian (SAC through its tanh squashing);
-        continuous actions are clipped to the action bounds.
+        continuous actions are clipped to the action bounds. A mirrored policy reflects the rows on
+        its other side before the network and their actions after it (:mod:`forgetful.policy.mirror`).
         """
         s = np.asarray(states, dtype=np.float32)
         c = np.asarray(contexts_norm, dtype=np.float32)
@@ -110,5 +116,6 @@ class UniversalPolicy:
             raise ForgetfulError(f"contexts must be (N, {len(self.features)}) matching {s.shape[0]} states; got {c.shape}")
         if not deterministic and rng is None:
             raise ForgetfulError("stochastic actions need a numpy Generator `rng` (so they are seeded)")
-        obs = augment(s, c)
-        return self._net.act(obs, deterministic, rng)
+        if self.mirror is not None:
+            return self.mirror.act(lambda s2, c2: self._net.act(augment(s2, c2), deterministic, rng), s, c)
+        return self._net.act(augment(s, c), deterministic, rng)

@@ -36,6 +36,9 @@ def check_init_from(folder: str | Path, env: str, feats: tuple[str, ...], algo: 
         raise PolicyArtifactError(f"--init-from {d}: {d / WEIGHTS_FILE} is missing")
     if m["env"] != env:
         raise PolicyArtifactError(f"--init-from {d} is a policy of environment {m['env']!r}, not {env!r}")
+    if "mirror" in m:
+        raise PolicyArtifactError(f"--init-from {d} is a mirrored policy (its network acts on one side only); "
+                                  f"start from its source, {m['mirror'].get('source', {}).get('folder', '?')}")
     if tuple(m["features"]) != tuple(feats):
         raise PolicyArtifactError(f"--init-from {d} is a policy with features {','.join(m['features'])!r}, "
                                   f"not {','.join(feats)!r}")

@@ -186,3 +186,31 @@ def test_a_mirrored_policy_is_refused_as_a_warm_start_and_as_a_source(tiny_sourc
         train_policy(PolicyConfig(*LANDER, tmp_path / "warm", algo="ppo", steps=64, init_from=out,
                                   eval_episodes=1, n_eval_sets=1, eval_set_size=2, progress=False))
     assert not (tmp_path / "warm").exists()
+
+
+ROOT = Path(__file__).resolve().parents[1]
+COMMITTED = sorted((ROOT / "policy-attempts").glob("lunarlander-*-mirror"))
+
+
+@pytest.mark.parametrize("folder", COMMITTED, ids=lambda p: p.name)
+def test_the_committed_mirrored_landers_are_their_sources_on_the_kept_side(folder):
+    """Each mirrored lander in policy-attempts/ names a source that is in the repository, unchanged
+    (its digest), with the same weights and evaluation contexts; its stored J* equals the source's
+    on the kept side, and its baselines are the source's."""
+    from forgetful.policy.value import value_of_information
+    from forgetful.runtime.config import policy_digest
+
+    block = json.loads((folder / "manifest.json").read_text())["mirror"]
+    src = ROOT / block["source"]["folder"]
+    assert policy_digest(src) == block["source"]["digest"]
+    for name in ("policy.safetensors", "eval_contexts.json", "train_contexts.json"):
+        assert (folder / name).read_bytes() == (src / name).read_bytes(), name
+    new, old = (json.loads((d / "j_star.json").read_text()) for d in (folder, src))
+    gx = np.stack([s.values[:, 0] for s in UniversalPolicy.load(folder).eval_sets()])
+    kept = gx <= 0 if block["kept"] == "negative" else gx >= 0
+    assert 0.3 < kept.mean() < 0.7
+    np.testing.assert_allclose(np.array(new["j_star"])[kept], np.array(old["j_star"])[kept], rtol=1e-9)
+    for k in ("j_default", "j_random"):
+        np.testing.assert_allclose(new[k], old[k], rtol=1e-9)
+    assert new["summary"]["value_of_information"] == value_of_information(new["j_star"], new["j_default"],
+                                                                          new["j_random"])

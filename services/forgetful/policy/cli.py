@@ -19,7 +19,7 @@ _FIELD = {"env": "env", "features": "features", "out": "out", "algo": "algo", "s
           "eval_set_size": "eval_set_size", "eval_max_steps": "eval_max_steps", "val_every": "val_every",
           "val_contexts": "val_contexts", "hp": "overrides", "baselines": "baselines", "threads": "threads",
           "progress": "progress", "overwrite": "overwrite", "checkpoint_every": "checkpoint_every",
-          "init_from": "init_from"}
+          "init_from": "init_from", "mirror": "mirror"}
 
 
 def train_policy_cmd(
@@ -58,6 +58,10 @@ def train_policy_cmd(
     init_from: Optional[Path] = typer.Option(
         None, "--init-from", help="Start from this PPO artifact's weights (a warm start: new optimiser, schedule "
                                   "and step count; its weights compete in validation at step 0)."),
+    mirror: Optional[str] = typer.Option(
+        None, "--mirror", help="negative or positive: train on that side of the reflected feature only "
+                               "(LunarLander's GRAVITY_X; every context folded onto it) and write a mirrored "
+                               "artifact, acting on the other side through the reflection."),
     hp: Optional[str] = typer.Option(None, "--hp", help='Hyperparameter overrides as JSON, e.g. \'{"n_envs": 4}\'.'),
     baselines: bool = typer.Option(True, "--baselines/--no-baselines",
                                    help="Also record default-context and random returns."),
@@ -82,7 +86,7 @@ def train_policy_cmd(
                   eval_episodes=eval_episodes, eval_sets=eval_sets, eval_set_size=eval_set_size, eval_max_steps=eval_max_steps, val_every=val_every,
                   val_contexts=val_contexts, hp=overrides, baselines=baselines, threads=threads,
                   progress=progress, overwrite=overwrite, checkpoint_every=checkpoint_every,
-                  init_from=init_from)
+                  init_from=init_from, mirror=mirror)
     command = shlex.join(["forgetful"] + sys.argv[1:])
     if resume is not None:
         given = {_FIELD[k]: v for k, v in values.items()

@@ -16,8 +16,9 @@ elsewhere the state and context are reflected, K acts on them and its action is 
 The mirrored policy is still a universal policy K'(s, c), given the same context (true, default or
 estimated) and nothing else. A manifest's ``"mirror"`` block turns it on
 (:meth:`~forgetful.policy.universal.UniversalPolicy.act` applies it, so J*, the baselines,
-validation and the rollout actors all act the same way), and :func:`mirror_artifact` writes such an
-artifact from another, choosing the kept side on contexts held out from the evaluation sets.
+validation and the rollout actors all act the same way). :func:`mirror_artifact` writes such an
+artifact from another, choosing the kept side on contexts held out from the evaluation sets, and
+``train-policy --mirror SIDE`` trains one on the kept side only (:func:`fold`).
 """
 
 from __future__ import annotations
@@ -121,6 +122,36 @@ def from_manifest(manifest: dict[str, Any]) -> Mirror | None:
     return Mirror(r, list(manifest["features"]).index(r.feature), block.get("kept"))
 
 
+def check_side(env: str, features: tuple[str, ...], side: str) -> Reflection:
+    """The environment's reflection, after checking ``side`` and that its feature is varied."""
+    r = reflection_of(env)
+    if side not in SIDES:
+        raise PolicyArtifactError(f"--mirror {side!r} is not one of {', '.join(SIDES)}")
+    if r.feature not in features:
+        raise PolicyArtifactError(f"--mirror {side} flips {r.feature}, which is not among the features "
+                                  f"{','.join(features)}")
+    return r
+
+
+def fold(contexts: ContextSet, side: str | None) -> ContextSet:
+    """``contexts`` with the reflected feature moved onto ``side`` (its sign set, its size kept);
+    unchanged for ``side=None``. A context and its reflection are the same task seen in a mirror, so
+    a folded set trains the kept side on the whole set's draws."""
+    if side is None:
+        return contexts
+    r = check_side(contexts.env, tuple(contexts.features), side)
+    vals = contexts.values.copy()
+    i = list(contexts.features).index(r.feature)
+    vals[:, i] = -np.abs(vals[:, i]) if side == "negative" else np.abs(vals[:, i])
+    return ContextSet(contexts.env, contexts.features, vals, contexts.seed, contexts.kind)
+
+
+def training_block(env: str, side: str) -> dict[str, Any]:
+    """The manifest's ``"mirror"`` block of a policy trained on one side (``train-policy --mirror``)."""
+    return {"feature": reflection_of(env).feature, "kept": side,
+            "trained": "on the kept side only: training and validation contexts folded onto it"}
+
+
 def choice_contexts(env: str, features: tuple[str, ...], n: int, seed: int) -> ContextSet:
     """The contexts the kept side is chosen on: uniform over the evaluation range, held out."""
     return sample_train(env, features, n, seed + CHOICE_SEED_OFFSET, "uniform")
@@ -189,5 +220,5 @@ def mirror_artifact(src: str | Path, out: str | Path, kept: str | None = None, c
     return block
 
 
-__all__ = ["CHOICE_SEED_OFFSET", "Mirror", "REFLECTIONS", "Reflection", "SIDES", "choice_contexts",
-           "from_manifest", "mirror_artifact", "reflection_of"]
+__all__ = ["CHOICE_SEED_OFFSET", "Mirror", "REFLECTIONS", "Reflection", "SIDES", "check_side", "choice_contexts",
+           "fold", "from_manifest", "mirror_artifact", "reflection_of", "training_block"]

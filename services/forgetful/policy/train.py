@@ -22,7 +22,7 @@ import numpy as np
 
 from ..envs import (TRAIN_SAMPLING, ContextSet, get_spec, make, sample_eval_sets, sample_train, save_contexts)
 from ..errors import ForgetfulError
-from . import algos, warmstart
+from . import algos, mirror, warmstart
 from .checkpoint import CheckpointError, read_checkpoint_meta
 from .artifact import MANIFEST_FORMAT, SB3Net, base_manifest, config_dict, package_versions
 from .normalize import ObsNormalizer, resolve_normalize
@@ -74,6 +74,10 @@ class PolicyConfig:
         init_from: a finished PPO artifact whose weights start this training (a warm start: a new
             optimiser, schedule and step count; :mod:`forgetful.policy.warmstart`). Its weights also
             compete in validation, at step 0.
+        mirror: ``"negative"`` or ``"positive"``: train on one side of the environment's reflected
+            feature only (every training and validation context folded onto it) and write a mirrored
+            artifact, which acts on the other side through the reflection
+            (:mod:`forgetful.policy.mirror`); ``None``: the whole range.
     """
 
     env: str
@@ -101,6 +105,7 @@ class PolicyConfig:
     checkpoint_every: int | None = None
     resume: Path | None = None
     init_from: Path | None = None
+    mirror: str | None = None
 
 
 # What a resumed run may set differently from the run that wrote the checkpoint.
@@ -130,6 +135,10 @@ def _resolve(cfg: PolicyConfig) -> tuple[str, tuple[str, ...], str, int]:
             raise ForgetfulError(f"{name} must be a positive number of steps, got {v}")
     if cfg.init_from is not None and algo in algos.BRAX_ALGOS:
         raise ForgetfulError(f"--init-from {cfg.init_from}: warm starts exist for SB3 PPO, not {algo!r}")
+    if cfg.mirror is not None:
+        if algo in algos.BRAX_ALGOS:
+            raise ForgetfulError(f"--mirror {cfg.mirror}: mirrored training exists for the SB3 algorithms, not {algo!r}")
+        mirror.check_side(spec.name, feats, cfg.mirror)
     if cfg.checkpoint_every is not None and algo in algos.BRAX_ALGOS:
         raise ForgetfulError(f"--checkpoint-every {cfg.checkpoint_every}: resumable checkpoints exist for the "
                              f"SB3 algorithms ({', '.join(algos.SB3_ALGOS)}), not {algo!r}")
@@ -196,7 +205,7 @@ def train_policy(cfg: PolicyConfig) -> Path:
         if cfg.init_from is not None:
             init = warmstart.check_init_from(cfg.init_from, env, feats, algo, hp["policy_kwargs"], hp.get("normalize"))
     out = _prepare_out(cfg)
-    train_set = sample_train(env, feats, cfg.n_train_contexts, cfg.seed, cfg.context_sampling)
+    train_set = mirror.fold(sample_train(env, feats, cfg.n_train_contexts, cfg.seed, cfg.context_sampling), cfg.mirror)
     if algo in algos.BRAX_ALGOS:
         from .brax_train import train_brax
 
@@ -390,7 +399,10 @@ def _train_sb3(cfg: PolicyConfig, env: str, feats: tuple[str, ...], algo: str, s
     if obs_norm is not None:
         manifest["observation"]["normalisation"] = obs_norm.manifest()
         manifest["weights"] += "; the observation statistics of the best-weights step (obs_norm/...)"
-    val = sample_train(env, feats, cfg.val_contexts, cfg.seed + VALIDATION_SEED_OFFSET, cfg.context_sampling)
+    if cfg.mirror is not None:  # validation acts as the artifact will, on contexts of the kept side
+        manifest["mirror"] = mirror.training_block(env, cfg.mirror)
+    val = mirror.fold(sample_train(env, feats, cfg.val_contexts, cfg.seed + VALIDATION_SEED_OFFSET,
+                                   cfg.context_sampling), cfg.mirror)
     validator = _Validator(env, feats, algo, val, cfg.val_episodes, manifest, model.get_vec_normalize_env())
     every = int(resume["val_every_used"]) if resume else int(cfg.val_every or max(steps // 20, 1))
     ck_dir = Path(cfg.resume) if cfg.resume is not None else out / CHECKPOINT_DIR

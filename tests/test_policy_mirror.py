@@ -214,3 +214,33 @@ def test_the_committed_mirrored_landers_are_their_sources_on_the_kept_side(folde
         np.testing.assert_allclose(new[k], old[k], rtol=1e-9)
     assert new["summary"]["value_of_information"] == value_of_information(new["j_star"], new["j_default"],
                                                                           new["j_random"])
+
+
+TINY_PPO = {"n_envs": 2, "n_steps": 64, "batch_size": 64, "policy_kwargs": {"net_arch": [16, 16], "activation": "tanh"}}
+
+
+def test_train_policy_mirror_trains_on_the_kept_side_and_writes_a_mirrored_artifact(tmp_path):
+    from forgetful.envs import sample_train
+
+    d = train_policy(PolicyConfig(*LANDER, tmp_path / "m", algo="ppo", steps=256, mirror="positive",
+                                  overrides=TINY_PPO, eval_episodes=1, n_eval_sets=1, eval_set_size=4,
+                                  eval_max_steps=50, val_contexts=2, progress=False))
+    m = json.loads((d / "manifest.json").read_text())
+    assert m["mirror"]["feature"] == "GRAVITY_X" and m["mirror"]["kept"] == "positive" and "trained" in m["mirror"]
+    trained = UniversalPolicy.load(d).train_contexts().values
+    drawn = sample_train(*LANDER, 300, 0, "authors").values
+    assert (trained[:, 0] >= 0).all() and (drawn[:, 0] < 0).sum() > 100
+    np.testing.assert_array_equal(trained[:, 0], np.abs(drawn[:, 0]))
+    np.testing.assert_array_equal(trained[:, 1], drawn[:, 1])
+    assert UniversalPolicy.load(d).mirror.kept == "positive"
+
+
+def test_train_policy_mirror_refuses_bad_input(tmp_path):
+    base = [FORGETFUL, "train-policy", "--algo", "ppo", "--steps", "64", "--no-progress"]
+    for args, names in [(["--env", "pendulum", "--features", "g,l", "--mirror", "negative"], "'pendulum'"),
+                        (["--env", "lunarlander", "--features", "GRAVITY_Y", "--mirror", "negative"], "GRAVITY_X"),
+                        (["--env", "lunarlander", "--features", "GRAVITY_X,GRAVITY_Y", "--mirror", "sideways"],
+                         "'sideways'")]:
+        p = subprocess.run([*base, *args, "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and names in p.stderr, (args, p.stderr)
+        assert not (tmp_path / "out").exists()

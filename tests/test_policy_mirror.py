@@ -224,10 +224,12 @@ TINY_PPO = {"n_envs": 2, "n_steps": 64, "batch_size": 64, "policy_kwargs": {"net
 
 def test_train_policy_mirror_trains_on_the_kept_side_and_writes_a_mirrored_artifact(tmp_path):
     from forgetful.envs import sample_train
+    from forgetful.policy.train import config_from_checkpoint
 
     d = train_policy(PolicyConfig(*LANDER, tmp_path / "m", algo="ppo", steps=256, mirror="positive",
                                   overrides=TINY_PPO, eval_episodes=1, n_eval_sets=1, eval_set_size=4,
-                                  eval_max_steps=50, val_contexts=2, progress=False))
+                                  eval_max_steps=50, val_contexts=2, progress=False, checkpoint_every=128))
+    assert config_from_checkpoint(d / "checkpoint").mirror == "positive"  # a resume trains the same side
     m = json.loads((d / "manifest.json").read_text())
     assert m["mirror"]["feature"] == "GRAVITY_X" and m["mirror"]["kept"] == "positive" and "trained" in m["mirror"]
     trained = UniversalPolicy.load(d).train_contexts().values

@@ -37,8 +37,10 @@ def check_init_from(folder: str | Path, env: str, feats: tuple[str, ...], algo: 
     if m["env"] != env:
         raise PolicyArtifactError(f"--init-from {d} is a policy of environment {m['env']!r}, not {env!r}")
     if "mirror" in m:
-        raise PolicyArtifactError(f"--init-from {d} is a mirrored policy (its network acts on one side only); "
-                                  f"start from its source, {m['mirror'].get('source', {}).get('folder', '?')}")
+        src = m["mirror"].get("source", {}).get("folder")
+        raise PolicyArtifactError(f"--init-from {d} is a mirrored policy (its network acts on one side of "
+                                  f"{m['mirror'].get('feature')} only); "
+                                  + (f"start from its source, {src}" if src else "warm starts take unmirrored artifacts"))
     if tuple(m["features"]) != tuple(feats):
         raise PolicyArtifactError(f"--init-from {d} is a policy with features {','.join(m['features'])!r}, "
                                   f"not {','.join(feats)!r}")

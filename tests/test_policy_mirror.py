@@ -249,3 +249,31 @@ def test_train_policy_mirror_refuses_bad_input(tmp_path):
         p = subprocess.run([*base, *args, "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
         assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and names in p.stderr, (args, p.stderr)
         assert not (tmp_path / "out").exists()
+
+
+def test_a_rollout_worker_acts_through_the_mirror(tmp_path):
+    """A detached rollout worker given a mirrored artifact collects with the mirrored policy: every
+    recorded action is the mirrored policy's for the recorded state and the context it was fed, and
+    on the reflected side many are not what the unmirrored source would have done."""
+    from forgetful.rollout import worker as W
+
+    d = tmp_path / "mirrored"
+    shutil.copytree(shipped_policy_dir(*LANDER), d)
+    m = json.loads((d / "manifest.json").read_text())
+    (d / "manifest.json").write_text(json.dumps({**m, "mirror": {"feature": "GRAVITY_X", "kept": "negative"}}))
+    mirrored, source = UniversalPolicy.load(d), UniversalPolicy.load(shipped_policy_dir(*LANDER))
+    w = W.RolloutWorker(W.WorkerConfig(run_id="mirror", actor=0, env="lunarlander", features=LANDER[1],
+                                       policy_dir=str(d), estimator="mlp-narrow", num_envs=8, seed=3,
+                                       deterministic=True), None, mirrored.train_contexts().values)
+    try:
+        kept = w.collect(1, 1600, store=False).kept
+    finally:
+        w.close()
+    reflected = differ = 0
+    for t in kept:
+        s, c = t.observations[:-1], t.context_estimates
+        np.testing.assert_array_equal(t.actions, mirrored.act(s, c))
+        if t.context[0] > 0:
+            reflected += len(t.actions)
+            differ += int((source.act(s, c) != t.actions).sum())
+    assert reflected > 200 and differ > 0.1 * reflected, (reflected, differ)

@@ -84,10 +84,6 @@ def lander() -> UniversalPolicy:
     return UniversalPolicy.load(shipped_policy_dir(*LANDER))
 
 
-def _mirrored(pol: UniversalPolicy, kept: str) -> UniversalPolicy:
-    return UniversalPolicy({**pol.manifest, "mirror": {"feature": "GRAVITY_X", "kept": kept}}, pol._net, pol.dir)
-
-
 def _rows(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     s = rng.normal(0, 0.5, (n, 8)).astype(np.float32)
@@ -100,7 +96,7 @@ def _rows(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("kept", SIDES)
 def test_a_mirrored_policy_acts_as_its_source_on_the_kept_side_and_reflected_on_the_other(lander, kept):
     s, c = _rows(400)
-    m = _mirrored(lander, kept)
+    m = lander.mirrored(kept)
     a, base = m.act(s, c), lander.act(s, c)
     other = c[:, 0] > 0 if kept == "negative" else c[:, 0] < 0
     assert other.sum() > 100 and (~other).sum() > 100

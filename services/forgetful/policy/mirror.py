@@ -172,7 +172,7 @@ def mirror_artifact(src: str | Path, out: str | Path, kept: str | None = None, c
     from ..evaluate.returns import evaluate_returns
     from ..runtime.config import policy_digest
     from .train import compute_j_star
-    from .universal import UniversalPolicy
+    from .universal import UniversalPolicy  # imported here: universal.py imports this module
 
     src, out = Path(src), Path(out)
     m = read_manifest(src)
@@ -199,8 +199,7 @@ def mirror_artifact(src: str | Path, out: str | Path, kept: str | None = None, c
     t0 = time.perf_counter()
     means: dict[str, float] = {}
     for side in ("source", *SIDES):
-        pol = base if side == "source" else UniversalPolicy(
-            {**m, "mirror": {"feature": r.feature, "kept": side}}, base._net, src)
+        pol = base if side == "source" else base.mirrored(side)
         j = evaluate_returns(pol, choice, true_context_factory(spec, feats), episodes, seed + CHOICE_SEED_OFFSET)
         means[side] = round(float(np.mean(j)), 4)
     chosen = kept if kept is not None else max(SIDES, key=lambda s: means[s])

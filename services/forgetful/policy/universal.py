@@ -70,6 +70,14 @@ class UniversalPolicy:
         net = load_net(m, wf)
         return cls(m, net, d)
 
+    def mirrored(self, kept: str) -> "UniversalPolicy":
+        """This policy acting on the ``kept`` side of its environment's reflected feature and through
+        the reflection on the other (:mod:`forgetful.policy.mirror`); the same network, not a copy."""
+        from .mirror import reflection_of
+
+        block = {"feature": reflection_of(self.env).feature, "kept": kept}
+        return UniversalPolicy({**self.manifest, "mirror": block}, self._net, self.dir)
+
     # -- artifact contents -----------------------------------------------------------------------
     def _need_dir(self) -> Path:
         if self.dir is None:

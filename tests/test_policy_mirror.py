@@ -21,6 +21,9 @@ from forgetful.policy.train import compute_j_star
 
 FORGETFUL = str(Path(sys.executable).with_name("forgetful"))
 LANDER = ("lunarlander", ("GRAVITY_X", "GRAVITY_Y"))
+ROOT = Path(__file__).resolve().parents[1]
+# an unmirrored lander to mirror: the PPO 1.2M shipped until 2026-12-24 (the shipped one is mirrored now)
+UNMIRRORED = ROOT / "policy-attempts" / "lunarlander-GRAVITY_X+GRAVITY_Y-ppo-1.2m-shipped-before"
 R = REFLECTIONS["lunarlander"]
 TERRAIN = [10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0, 11]  # chunk i of 11 becomes chunk 10 - i; the 12th is the wrap
 
@@ -81,7 +84,7 @@ def test_the_reflected_world_follows_the_reflected_actions(gx, gy, seed):
 
 @pytest.fixture(scope="module")
 def lander() -> UniversalPolicy:
-    return UniversalPolicy.load(shipped_policy_dir(*LANDER))
+    return UniversalPolicy.load(UNMIRRORED)
 
 
 def _rows(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -114,9 +117,9 @@ def test_a_mirrored_policy_acts_as_its_source_on_the_kept_side_and_reflected_on_
 
 @pytest.fixture(scope="module")
 def tiny_source(tmp_path_factory) -> Path:
-    """The shipped lander with two evaluation sets of four contexts and 2 episodes of 100 steps."""
+    """The 1.2M lander with two evaluation sets of four contexts and 2 episodes of 100 steps."""
     d = tmp_path_factory.mktemp("mirror") / "source"
-    shutil.copytree(shipped_policy_dir(*LANDER), d)
+    shutil.copytree(UNMIRRORED, d)
     save_contexts(d / "eval_contexts.json", sample_eval_sets(*LANDER, n_sets=2, size=4))
     compute_j_star(d, episodes=2, seed=0, max_steps=100)
     return d
@@ -184,7 +187,6 @@ def test_a_mirrored_policy_is_refused_as_a_warm_start_and_as_a_source(tiny_sourc
     assert not (tmp_path / "warm").exists()
 
 
-ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = sorted((ROOT / "policy-attempts").glob("lunarlander-*-mirror"))
 
 
@@ -201,8 +203,12 @@ def test_the_committed_mirrored_landers_are_their_sources_on_the_kept_side(folde
     from forgetful.runtime.config import policy_digest
 
     block = json.loads((folder / "manifest.json").read_text())["mirror"]
-    src = ROOT / block["source"]["folder"]
-    assert policy_digest(src) == block["source"]["digest"]
+    # the source by its digest: where it was when mirrored, or where it was moved to since (the
+    # lander shipped until 2026-12-24 now lives in policy-attempts/)
+    where = [ROOT / block["source"]["folder"], *(p.parent for p in (ROOT / "policy-attempts").glob("*/manifest.json"))]
+    src = next((d for d in where if (d / "manifest.json").is_file() and policy_digest(d) == block["source"]["digest"]),
+               None)
+    assert src is not None, block["source"]
     for name in ("policy.safetensors", "eval_contexts.json", "train_contexts.json"):
         assert (folder / name).read_bytes() == (src / name).read_bytes(), name
     new, old = (json.loads((d / "j_star.json").read_text()) for d in (folder, src))
@@ -254,10 +260,10 @@ def test_a_rollout_worker_acts_through_the_mirror(tmp_path):
     from forgetful.rollout import worker as W
 
     d = tmp_path / "mirrored"
-    shutil.copytree(shipped_policy_dir(*LANDER), d)
+    shutil.copytree(UNMIRRORED, d)
     m = json.loads((d / "manifest.json").read_text())
     (d / "manifest.json").write_text(json.dumps({**m, "mirror": {"feature": "GRAVITY_X", "kept": "negative"}}))
-    mirrored, source = UniversalPolicy.load(d), UniversalPolicy.load(shipped_policy_dir(*LANDER))
+    mirrored, source = UniversalPolicy.load(d), UniversalPolicy.load(UNMIRRORED)
     w = W.RolloutWorker(W.WorkerConfig(run_id="mirror", actor=0, env="lunarlander", features=LANDER[1],
                                        policy_dir=str(d), estimator="mlp-narrow", num_envs=8, seed=3,
                                        deterministic=True), None, mirrored.train_contexts().values)
@@ -273,3 +279,16 @@ def test_a_rollout_worker_acts_through_the_mirror(tmp_path):
             reflected += len(t.actions)
             differ += int((source.act(s, c) != t.actions).sum())
     assert reflected > 200 and differ > 0.1 * reflected, (reflected, differ)
+
+
+def test_the_shipped_lander_is_the_committed_mirror_trained_artifact():
+    """The LunarLander policy shipped since 2026-12-24 is the lander trained on negative GRAVITY_X
+    only and acting through the reflection elsewhere, byte for byte the folder committed in
+    policy-attempts/ (which configs/paper-lunarlander-mirror-trained.yaml names)."""
+    shipped = shipped_policy_dir(*LANDER)
+    kept = ROOT / "policy-attempts" / "lunarlander-GRAVITY_X+GRAVITY_Y-ppo-10m-ft-5m-uniform-ft-5m-val200-ft-5m-mirror-trained"
+    assert sorted(p.name for p in shipped.iterdir()) == sorted(p.name for p in kept.iterdir())
+    for p in kept.iterdir():
+        assert (shipped / p.name).read_bytes() == p.read_bytes(), p.name
+    pol = UniversalPolicy.load(shipped)
+    assert pol.mirror is not None and pol.mirror.kept == "negative"

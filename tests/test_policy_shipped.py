@@ -16,6 +16,8 @@ from forgetful.policy.shipped import shipped_policies
 
 SHIPPED_NOW = shipped_policies()
 ROOT = Path(__file__).resolve().parents[1]
+# the lander shipped until 2026-12-24 (PPO 1.2M, unmirrored), which the scripts' tests below read
+LANDER_1_2M = ROOT / "policy-attempts" / "lunarlander-GRAVITY_X+GRAVITY_Y-ppo-1.2m-shipped-before"
 
 
 def test_every_listed_policy_is_shipped():
@@ -105,9 +107,10 @@ def test_stored_value_of_information_matches_its_tables(env, feats, folder):
 # are strict expected failures: they stay visible, and a retrained policy that meets them turns the
 # xfail into a failure that asks for this table to be updated.
 ACCEPTANCE = {  # folder: (issue thresholds, met now?, the level tested as a regression floor)
+    # J* mean >= 150 and the 85% share are met since 2026-12-24 (the mirrored lander); min |J*| >= 10 is not
     "lunarlander-GRAVITY_X+GRAVITY_Y": ({"min-share-beats-default": 0.85, "min-j-star-mean": 150, "min-abs-j-star": 10},
-                                        False, {"min-share-beats-default": 0.89, "min-j-star-mean": 45,
-                                                "min-abs-j-star": 0.19}),
+                                        False, {"min-share-beats-default": 0.92, "min-j-star-mean": 160,
+                                                "min-abs-j-star": 0.69}),
     "pendulum-g+l": ({"min-share-beats-default": 0.85}, True, {"min-share-beats-default": 0.90}),
     # three attempts at the paper's budget missed 70%: docs/policies.md states the measured level
     # of the best (shipped) one as acrobot's threshold, as issue 15 allows
@@ -271,10 +274,10 @@ def test_voi_by_distance_script_agrees_with_the_stored_share() -> None:
 
 
 def test_voi_by_feature_script_agrees_with_the_stored_summary() -> None:
-    """scripts/voi_by_feature.py (docs/policies.md's LunarLander breakdown) on the shipped lander:
-    its bins cover every context, and pooled back they give the stored share, J* mean and the
-    count of contexts with |J*| < 10; the row of docs/policies.md's table for the shipped lander
-    is what the script prints."""
+    """scripts/voi_by_feature.py (docs/policies.md's LunarLander breakdown) on the 1.2M lander
+    shipped until 2026-12-24: its bins cover every context, and pooled back they give the stored
+    share, J* mean and the count of contexts with |J*| < 10; that lander's row of docs/policies.md's
+    table is what the script prints."""
     import json
     import subprocess
     import sys
@@ -283,7 +286,7 @@ def test_voi_by_feature_script_agrees_with_the_stored_summary() -> None:
     import numpy as np
 
     root = Path(__file__).resolve().parents[1]
-    folder = root / "services" / "forgetful" / "policies" / "lunarlander-GRAVITY_X+GRAVITY_Y"
+    folder = LANDER_1_2M
     run = subprocess.run([sys.executable, str(root / "scripts" / "voi_by_feature.py"), "GRAVITY_X=-5,-3,-1,1,3,5",
                           str(folder)], capture_output=True, text=True, check=True, timeout=60)
     out = json.loads(run.stdout)
@@ -296,7 +299,7 @@ def test_voi_by_feature_script_agrees_with_the_stored_summary() -> None:
     js = np.concatenate([np.asarray(r, dtype=np.float64) for r in data["j_star"]])
     assert sum(b["j_star_mean"] * b["contexts"] for b in bins) / n == pytest.approx(js.mean())
     assert sum(b["abs_j_star_below_10"] for b in bins) == int((np.abs(js) < 10).sum())
-    row = "| PPO 1.2M (shipped) | " + " | ".join(
+    row = "| PPO 1.2M (shipped until 2026-12-24) | " + " | ".join(
         f"{b['j_star_mean']:.1f}, {'p10 ' if i == 0 else ''}{b['j_star_p10']:.1f}, "
         f"{'default ' if i == 0 else ''}{b['j_default_mean']:.1f}, {100 * b['beats']:.0f}%, {b['abs_j_star_below_10']}"
         for i, b in enumerate(bins)) + " |"
@@ -326,10 +329,11 @@ def test_lander_rest_probe_sets_the_real_lander_down_and_reports_its_outcome() -
 
 
 def test_paired_policies_script_agrees_with_the_stored_tables() -> None:
-    """scripts/paired_policies.py (docs/policies.md, "Warm starts from the 10M lander") on the shipped
-    lander and the seed-1 lander: its figures are the stored tables' (each share is the stored
-    summary's, the mean difference is that of the stored J* means, and the change in share is the
-    discordant contexts' balance); artifacts of other evaluation contexts are refused with one line."""
+    """scripts/paired_policies.py (docs/policies.md, "Warm starts from the 10M lander") on the 1.2M
+    lander shipped until 2026-12-24 and its seed-1 twin: its figures are the stored tables' (each
+    share is the stored summary's, the mean difference is that of the stored J* means, and the
+    change in share is the discordant contexts' balance); artifacts of other evaluation contexts
+    are refused with one line."""
     import json
     import subprocess
     import sys
@@ -337,7 +341,7 @@ def test_paired_policies_script_agrees_with_the_stored_tables() -> None:
 
     root = Path(__file__).resolve().parents[1]
     script = str(root / "scripts" / "paired_policies.py")
-    shipped = root / "services" / "forgetful" / "policies" / "lunarlander-GRAVITY_X+GRAVITY_Y"
+    shipped = LANDER_1_2M
     seed1 = root / "policy-attempts" / "lunarlander-GRAVITY_X+GRAVITY_Y-ppo-1.2m-seed1"
     run = subprocess.run([sys.executable, script, str(shipped), str(seed1)], capture_output=True, text=True,
                          check=True, timeout=60)
@@ -372,7 +376,7 @@ def test_near_zero_contexts_script_agrees_with_the_stored_tables() -> None:
 
     root = Path(__file__).resolve().parents[1]
     script = str(root / "scripts" / "near_zero_contexts.py")
-    landers = [root / "services" / "forgetful" / "policies" / "lunarlander-GRAVITY_X+GRAVITY_Y",
+    landers = [LANDER_1_2M,
                *(root / "policy-attempts" / f"lunarlander-GRAVITY_X+GRAVITY_Y-ppo-1.2m-seed{s}" for s in (1, 2))]
     run = subprocess.run([sys.executable, script, *map(str, landers)], capture_output=True, text=True, check=True,
                          timeout=60)

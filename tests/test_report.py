@@ -354,16 +354,14 @@ def test_docs_results_tables_match_the_report() -> None:
     ep = [next(line for line in md.splitlines() if line.startswith(f"| early-stopping | lstm | random | {a} | "))
           .split(" | ")[-1].split(" ")[0] for a in ("0.5", "0.8", "0.9", "1")]
     assert f"LSTM {', '.join(ep)} at alpha 0.5, 0.8, 0.9, 1" in " ".join(doc.split())
-    # the default-context normalised gaps quoted in the text
-    row = next(line for line in md.splitlines()
-               if line.startswith("| lunarlander (GRAVITY_X,GRAVITY_Y) | early-stopping | lstm | random | 1 |"))
-    assert row.endswith("| 0.66 ± 0.00 |") and "| 0.66 |" in doc
-    # The shipped Pendulum (g, l), Acrobot and MountainCar artifacts were retrained after these
-    # runs: their tables no longer give the default-context gap the runs recorded, so the report
-    # leaves the figure out rather than print the new policies' (the text quotes the old artifacts'
-    # figures, and the artifacts are kept in policy-attempts/)
+    # The shipped Pendulum (g, l), Acrobot, MountainCar and (on 2026-12-24) LunarLander artifacts
+    # were retrained after these runs: their tables no longer give the default-context gap the runs
+    # recorded, so the report leaves the figure out rather than print the new policies' (the text
+    # quotes the old artifacts' figures, and the artifacts are kept in policy-attempts/)
+    assert "| 0.66 |" in doc  # LunarLander's, from the 1.2M lander these runs used
     for env, old in (("pendulum (g,l)", "pendulum-g+l-ddpg-50k"), ("acrobot (LINK_MASS_1,LINK_LENGTH_1)", "acrobot-LINK_MASS_1+LINK_LENGTH_1-ppo-1m"),
-                     ("mountaincar (gravity,force)", "mountaincar-gravity+force-dqn-300k")):
+                     ("mountaincar (gravity,force)", "mountaincar-gravity+force-dqn-300k"),
+                     ("lunarlander (GRAVITY_X,GRAVITY_Y)", "lunarlander-GRAVITY_X+GRAVITY_Y-ppo-1.2m")):
         row = next(line for line in md.splitlines() if line.startswith(f"| {env} | early-stopping | lstm | random | 1 |"))
         assert row.endswith("| — | — |"), row
         assert f"policy-attempts/{old}-shipped-before" in doc, env

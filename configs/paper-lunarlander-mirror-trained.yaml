@@ -1,0 +1,32 @@
+# configs/paper-lunarlander.yaml's random-deletion block (80 runs) with a stronger LunarLander policy:
+# the PPO lander of docs/policies.md trained 10M + 5M + 5M steps from warm starts and then 5M more on
+# negative GRAVITY_X only (`train-policy --mirror negative`), acting on positive GRAVITY_X through
+# the reflection. J* mean 166.2 against the shipped 1.2M lander's 45.8; J* beats the default context
+# on 93.0% of the evaluation contexts (89.6%); mean gain 0.325 (0.285); min abs J* 0.70 (0.2).
+# Only the policy changes, so the two grids show whether deletion's verdicts hold with a lander that
+# lands (docs/results.md, "A stronger lander").
+#   forgetful sweep configs/paper-lunarlander-mirror-trained.yaml --estimate
+#   forgetful sweep configs/paper-lunarlander-mirror-trained.yaml --out docs/results/paper-lunarlander-mirror-trained
+# Run from the repository's root (the policy's folder is relative to it).
+name: paper-lunarlander-mirror-trained
+parallel: 2
+settings:
+  env: lunarlander
+  features: GRAVITY_X,GRAVITY_Y
+  policy: policy-attempts/lunarlander-GRAVITY_X+GRAVITY_Y-ppo-10m-ft-5m-uniform-ft-5m-val200-ft-5m-mirror-trained
+  rounds: 6
+  samples_per_round: 20000
+  eval_contexts_per_set: 0
+  eval_episodes: 10
+  train_protocol: fixed-steps
+  actors: 1
+grid:
+  - &random
+    seed: 0
+    estimator: [mlp-wide, mlp-narrow, lstm, gru]
+    deletion: random
+    alpha: [0.5, 0.8, 0.9, 1.0]
+  - {<<: *random, seed: 1}
+  - {<<: *random, seed: 2}
+  - {<<: *random, seed: 3}
+  - {<<: *random, seed: 4}

@@ -548,6 +548,34 @@ def test_docs_results_across_policies_rows_match_the_report() -> None:
     assert any("over 3 environment(s), 9 policies" in line for line in table_lines)  # normalised gap
 
 
+def test_docs_results_stronger_lander_rows_match_its_report() -> None:
+    """docs/results.md's section on the LunarLander random-deletion block run with the lander shipped
+    since 2026-12-24 copies its table lines from the report of
+    docs/results/paper-lunarlander-mirror-trained/ (or, marked so, from the seed-0 grid's beside it),
+    and all 80 runs used that lander: the shipped artifact and its copy in policy-attempts/."""
+    from forgetful.experiments.report import report_markdown, seed_split
+    from forgetful.policy.shipped import shipped_policy_dir
+    from forgetful.runtime.config import policy_digest
+
+    root = Path(__file__).resolve().parents[1]
+    table_lines = _results_section_table_lines(root, "### A stronger lander")
+    folder = root / "docs" / "results" / "paper-lunarlander-mirror-trained"
+    es = load_results(folder)
+    kept = root / "policy-attempts" / "lunarlander-GRAVITY_X+GRAVITY_Y-ppo-10m-ft-5m-uniform-ft-5m-val200-ft-5m-mirror-trained"
+    digest = policy_digest(kept)
+    assert policy_digest(shipped_policy_dir("lunarlander", "GRAVITY_X,GRAVITY_Y")) == digest
+    assert len(es) == 80 and {e.policy_digest for e in es} == {digest}
+    assert {(e.estimator, e.alpha, e.seed) for e in es} == {
+        (m, a, s) for m in ("mlp-wide", "mlp-narrow", "lstm", "gru") for a in (0.5, 0.8, 0.9, 1.0) for s in range(5)}
+    md = report_markdown(es, seed_split(es), "lstm", "docs/results/paper-lunarlander-mirror-trained")
+    assert md == (folder / "tables.md").read_text()
+    md = set(md.splitlines())
+    old = load_results(root / "docs" / "results" / "paper" / "lunarlander")
+    md_old = set(report_markdown(old, seed_split(old), "lstm", "docs/results/paper/lunarlander").splitlines())
+    for line in table_lines:
+        assert line in md or line in md_old, line
+    assert sum(line in md and line not in md_old for line in table_lines) >= 8
+
 def test_docs_results_reruns_match_their_reports() -> None:
     """docs/results.md's "Reruns" section: the rerun verdicts it quotes are the reports' own
     claim cells on docs/results/reruns-2026-12-23/ (alone, and the MountainCar rerun pooled with

@@ -1,10 +1,11 @@
 # configs/paper-lunarlander.yaml's random-deletion block (80 runs) with a stronger LunarLander policy:
 # the PPO lander of docs/policies.md trained 10M + 5M + 5M steps from warm starts and then 5M more on
 # negative GRAVITY_X only (`train-policy --mirror negative`), acting on positive GRAVITY_X through
-# the reflection. J* mean 166.2 against the shipped 1.2M lander's 45.8; J* beats the default context
-# on 93.0% of the evaluation contexts (89.6%); mean gain 0.325 (0.285); min abs J* 0.70 (0.2).
-# Only the policy changes, so the two grids show whether deletion's verdicts hold with a lander that
-# lands (docs/results.md, "A stronger lander").
+# the reflection; the shipped LunarLander policy since 2026-12-24 (this folder is its copy). J* mean
+# 166.2 against 45.8 for the PPO 1.2M lander shipped before, with which configs/paper-lunarlander.yaml
+# ran; J* beats the default context on 93.0% of the evaluation contexts (89.6%); mean gain 0.325
+# (0.285); min abs J* 0.70 (0.19). Only the policy changes, so the two grids show whether deletion's
+# verdicts hold with a lander that lands (docs/results.md, "A stronger lander").
 #   forgetful sweep configs/paper-lunarlander-mirror-trained.yaml --estimate
 #   forgetful sweep configs/paper-lunarlander-mirror-trained.yaml --out docs/results/paper-lunarlander-mirror-trained
 # Run from the repository's root (the policy's folder is relative to it).

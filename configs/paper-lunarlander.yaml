@@ -9,6 +9,10 @@
 # (the same losses and gaps to the last digit), so LunarLander, the costliest grid, does not run
 # those 40 runs twice.
 # Blocks go seed by seed so that a sweep stopped early holds complete seeds; it resumes when started again:
+# Its committed runs (docs/results/paper/lunarlander) used the PPO 1.2M lander shipped until 2026-12-24, now in
+# policy-attempts/lunarlander-GRAVITY_X+GRAVITY_Y-ppo-1.2m-shipped-before; without a `policy:` setting this file
+# runs the shipped lander, so resuming into that folder is refused (another policy digest): use a new --out, or
+# add `policy: policy-attempts/lunarlander-GRAVITY_X+GRAVITY_Y-ppo-1.2m-shipped-before` to repeat those runs.
 #   forgetful sweep configs/paper-lunarlander.yaml --estimate     # predicted wall time first
 #   forgetful sweep configs/paper-lunarlander.yaml --out docs/results/paper/lunarlander
 name: paper-lunarlander

@@ -1,4 +1,5 @@
-# configs/paper-lunarlander.yaml's random-deletion block alone (80 fixed-steps runs, the shipped lander): the same
+# configs/paper-lunarlander.yaml's random-deletion block alone (80 fixed-steps runs, the PPO 1.2M lander shipped until
+# 2026-12-24, named below since another lander is shipped): the same
 # settings, so the same run ids as the committed grid in docs/results/paper/lunarlander. Run again on 2026-12-23 with
 # the lean LunarLander copies, seeds 0-2 first and seeds 3-4 from that exported part (a sweep skips the runs its
 # folder already holds); exported to docs/results/reruns-2026-12-23/lunarlander-random (docs/results.md, "Reruns").
@@ -7,6 +8,7 @@ parallel: 2
 settings:
   env: lunarlander
   features: GRAVITY_X,GRAVITY_Y
+  policy: policy-attempts/lunarlander-GRAVITY_X+GRAVITY_Y-ppo-1.2m-shipped-before
   rounds: 6
   samples_per_round: 20000
   eval_contexts_per_set: 0

@@ -282,7 +282,8 @@ def test_artifacts_without_normalisation_act_on_the_raw_observation():
     """Every shipped artifact trained without normalize has no statistics and acts exactly as SB3's
     own policy on [context, state], as before normalisation existed; one trained with it (Acrobot and
     MountainCar since 2026-12-16) carries its statistics and acts as SB3's policy on the observation
-    normalised with them."""
+    normalised with them. A mirrored one (LunarLander since 2026-12-24) acts so on its kept side, and
+    on the other side takes SB3's action for the reflected state and context, reflected back."""
     from safetensors.torch import load_file
 
     from forgetful.policy import algos
@@ -299,11 +300,24 @@ def test_artifacts_without_normalisation_act_on_the_raw_observation():
                                  pol.action_space, pol.manifest["policy_kwargs"])
         sb3.load_state_dict({k: v for k, v in tensors.items() if not k.startswith("obs_norm/")}, strict=False)
         s, c = _random_rows(pol, 256, 1)
-        obs = augment(s, c)
+        flip = np.zeros(len(s), dtype=bool)
+        if pol.mirror is not None:  # both sides of the mirrored feature, half the rows each
+            m = pol.mirror
+            c[::2, m.index] *= -1
+            flip = c[:, m.index] > 0 if m.kept == "negative" else c[:, m.index] < 0
+            assert 0 < flip.sum() < len(s)
+        s_in, c_in = s.copy(), c.copy()
+        if flip.any():
+            s_in[flip] = pol.mirror.reflection.states(s[flip])
+            c_in[flip, pol.mirror.index] *= -1
+        obs = augment(s_in, c_in)
         if trained_with:
             normalised.add(folder.name)
             obs = pol.obs_normalizer(obs)
         want, _ = sb3.predict(obs, deterministic=True)
+        if flip.any():
+            want = want.copy()
+            want[flip] = pol.mirror.reflection.actions(want[flip])
         got = pol.act(s, c)
         if pol.discrete:
             np.testing.assert_array_equal(got, want, err_msg=folder.name)

@@ -6,6 +6,9 @@
 # ran; J* beats the default context on 93.0% of the evaluation contexts (89.6%); mean gain 0.325
 # (0.285); min abs J* 0.70 (0.19). Only the policy changes, so the two grids show whether deletion's
 # verdicts hold with a lander that lands (docs/results.md, "A stronger lander").
+# After the random block, configs/paper-lunarlander.yaml's strategy rules at alpha 0.8 (stale and
+# uniform first, the two issue 16's grid names, then age-weighted), seed by seed within each, so that
+# a sweep stopped early holds complete seeds of the first rules.
 #   forgetful sweep configs/paper-lunarlander-mirror-trained.yaml --estimate
 #   forgetful sweep configs/paper-lunarlander-mirror-trained.yaml --out docs/results/paper-lunarlander-mirror-trained
 # Run from the repository's root (the policy's folder is relative to it).
@@ -31,3 +34,21 @@ grid:
   - {<<: *random, seed: 2}
   - {<<: *random, seed: 3}
   - {<<: *random, seed: 4}
+  - &strategies
+    seed: 0
+    estimator: [mlp-wide, mlp-narrow, lstm, gru]
+    deletion: [stale, uniform]
+    alpha: 0.8
+  - {<<: *strategies, seed: 1}
+  - {<<: *strategies, seed: 2}
+  - {<<: *strategies, seed: 3}
+  - {<<: *strategies, seed: 4}
+  - &age
+    seed: 0
+    estimator: [mlp-wide, mlp-narrow, lstm, gru]
+    deletion: age-weighted
+    alpha: 0.8
+  - {<<: *age, seed: 1}
+  - {<<: *age, seed: 2}
+  - {<<: *age, seed: 3}
+  - {<<: *age, seed: 4}

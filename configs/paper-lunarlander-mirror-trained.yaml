@@ -8,7 +8,8 @@
 # verdicts hold with a lander that lands (docs/results.md, "A stronger lander").
 # After the random block, configs/paper-lunarlander.yaml's strategy rules at alpha 0.8 (stale and
 # uniform first, the two issue 16's grid names, then age-weighted), seed by seed within each, so that
-# a sweep stopped early holds complete seeds of the first rules.
+# a sweep stopped early holds complete seeds of the first rules. Its adaptive and `authors` blocks
+# are not run with this lander.
 #   forgetful sweep configs/paper-lunarlander-mirror-trained.yaml --estimate
 #   forgetful sweep configs/paper-lunarlander-mirror-trained.yaml --out docs/results/paper-lunarlander-mirror-trained
 # Run from the repository's root (the policy's folder is relative to it).

@@ -7,9 +7,9 @@
 # (0.285); min abs J* 0.70 (0.19). Only the policy changes, so the two grids show whether deletion's
 # verdicts hold with a lander that lands (docs/results.md, "A stronger lander").
 # After the random block, configs/paper-lunarlander.yaml's strategy rules at alpha 0.8 (stale and
-# uniform first, the two issue 16's grid names, then age-weighted), seed by seed within each, so that
-# a sweep stopped early holds complete seeds of the first rules. Its adaptive and `authors` blocks
-# are not run with this lander.
+# uniform first, the two issue 16's grid names, then age-weighted) and its adaptive rule over
+# {0.5, 0.8, 0.9, 1.0}, seed by seed within each, so that a sweep stopped early holds complete seeds
+# of the first rules. Its `authors` block (40 recurrent runs) is not run with this lander.
 #   forgetful sweep configs/paper-lunarlander-mirror-trained.yaml --estimate
 #   forgetful sweep configs/paper-lunarlander-mirror-trained.yaml --out docs/results/paper-lunarlander-mirror-trained
 # Run from the repository's root (the policy's folder is relative to it).
@@ -53,3 +53,12 @@ grid:
   - {<<: *age, seed: 2}
   - {<<: *age, seed: 3}
   - {<<: *age, seed: 4}
+  - &adaptive
+    seed: 0
+    estimator: [mlp-wide, mlp-narrow, lstm, gru]
+    deletion: adaptive
+    alpha_set: [0.5, 0.8, 0.9, 1.0]
+  - {<<: *adaptive, seed: 1}
+  - {<<: *adaptive, seed: 2}
+  - {<<: *adaptive, seed: 3}
+  - {<<: *adaptive, seed: 4}

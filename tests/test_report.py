@@ -552,8 +552,8 @@ def test_docs_results_stronger_lander_rows_match_its_report() -> None:
     """docs/results.md's section on the LunarLander runs made with the lander shipped since
     2026-12-24 copies its table lines from the report of
     docs/results/paper-lunarlander-mirror-trained/ (or, marked so, from the seed-0 grid's beside it),
-    and all 140 runs (the random-deletion block and the strategy rules at alpha 0.8) used that
-    lander: the shipped artifact and its copy in policy-attempts/."""
+    and all 160 runs (the random-deletion block, the strategy rules at alpha 0.8 and the adaptive
+    rule) used that lander: the shipped artifact and its copy in policy-attempts/."""
     from forgetful.experiments.report import report_markdown, seed_split
     from forgetful.policy.shipped import shipped_policy_dir
     from forgetful.runtime.config import policy_digest
@@ -565,11 +565,12 @@ def test_docs_results_stronger_lander_rows_match_its_report() -> None:
     kept = root / "policy-attempts" / "lunarlander-GRAVITY_X+GRAVITY_Y-ppo-10m-ft-5m-uniform-ft-5m-val200-ft-5m-mirror-trained"
     digest = policy_digest(kept)
     assert policy_digest(shipped_policy_dir("lunarlander", "GRAVITY_X,GRAVITY_Y")) == digest
-    assert len(es) == 140 and {e.policy_digest for e in es} == {digest}
+    assert len(es) == 160 and {e.policy_digest for e in es} == {digest}
     estimators = ("mlp-wide", "mlp-narrow", "lstm", "gru")
     assert {(e.estimator, e.deletion, e.alpha, e.seed) for e in es} == (
         {(m, "random", a, s) for m in estimators for a in (0.5, 0.8, 0.9, 1.0) for s in range(5)}
-        | {(m, d, 0.8, s) for m in estimators for d in ("stale", "uniform", "age-weighted") for s in range(5)})
+        | {(m, d, 0.8, s) for m in estimators for d in ("stale", "uniform", "age-weighted") for s in range(5)}
+        | {(m, "adaptive", 1.0, s) for m in estimators for s in range(5)})  # adaptive: no fixed alpha, its config keeps alpha 1
     md = report_markdown(es, seed_split(es), "lstm", "docs/results/paper-lunarlander-mirror-trained")
     assert md == (folder / "tables.md").read_text()
     md = set(md.splitlines())

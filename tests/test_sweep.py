@@ -16,6 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from forgetful.errors import ForgetfulError
@@ -212,6 +213,52 @@ def test_estimate_prints_a_time_per_phase_and_runs_nothing(tmp_path) -> None:
     finally:
         client.close()
         emb.stop()
+
+
+def test_estimate_prices_round_one_at_its_own_rate_and_every_adaptive_candidate() -> None:
+    from forgetful.experiments.estimate import LEARNER_LOAD_SECONDS, Rates, run_cost
+    from forgetful.runtime.config import RunConfig
+
+    env, feats, pol = _policy()
+    base = dict(env=env, features=tuple(feats.split(",")), policy=str(pol), rounds=3, samples_per_round=1000,
+                actors=2, train_steps=20)
+    rates = Rates(act_steps_per_second=500.0, true_context_steps_per_second=2000.0, mean_episode_steps=200.0,
+                  seconds_per_gradient_step=0.01, score_windows_per_second=1e5, eval_seconds_per_episode=0.1)
+    cfg = RunConfig(**base).validated()
+    cost = run_cost(cfg, rates)
+    # round 1 on the true context at its rate, rounds 2-3 and the deployment with the estimator, over 2 actors
+    assert cost["collect"] == pytest.approx((1000 / 2000 + (2 * 1000 + cfg.deployment_steps) / 500) / 2)
+    assert cost["train"] == pytest.approx(3 * 20 * 0.01 + LEARNER_LOAD_SECONDS)
+    adaptive = RunConfig(**base, deletion="adaptive", alpha_set=(0.5, 0.9, 1.0)).validated()
+    # the run's own training and one copy per candidate alpha, every round
+    assert run_cost(adaptive, rates)["train"] == pytest.approx(4 * 3 * 20 * 0.01 + LEARNER_LOAD_SECONDS)
+
+
+def test_estimate_evaluation_runs_the_estimator_and_acts_on_the_true_context() -> None:
+    from forgetful.experiments.estimate import _PricedTrueContext
+
+    class Recording:  # stands in for EstimatorProvider: records what the evaluation asked of it
+        def __init__(self):
+            self.calls = []
+
+        def reset(self, mask, obs):
+            self.calls.append(("reset", mask.tolist()))
+
+        def estimate(self, obs, rows=None):
+            self.calls.append(("estimate", None if rows is None else rows.tolist()))
+            return np.full((len(obs) if rows is None else len(rows), 2), 9.0, np.float32)
+
+        def observe(self, actions):
+            self.calls.append(("observe", actions.tolist()))
+
+    true = np.array([[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]], np.float32)
+    inner = Recording()
+    p = _PricedTrueContext(inner, true)
+    p.reset(np.ones(3, bool), np.zeros((3, 4)))
+    assert np.array_equal(p.estimate(np.zeros((3, 4))), true)
+    p.observe(np.array([0, 1, 2]))
+    assert np.array_equal(p.estimate(np.zeros((3, 4)), np.array([0, 2])), true[[0, 2]])
+    assert inner.calls == [("reset", [True] * 3), ("estimate", None), ("observe", [0, 1, 2]), ("estimate", [0, 2])]
 
 
 # -- one RunState: a run's state.json resumes in a sweep's child run, and the other way round ----

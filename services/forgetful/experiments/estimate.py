@@ -3,20 +3,23 @@
 For every distinct (environment, features, policy, estimator, protocol) of the grid, a few seconds
 of the real code are timed in this process, without Redis or Ray (a detached rollout worker):
 
-- acting: steps per second of K(phi(history)) over ``envs_per_actor`` copies (collection with the
-  estimator in the loop, ``store=False``; for a batch stepped whole, a budget that fills every
-  copy), and the mean episode length it met;
-- training: seconds per gradient step of the run's protocol on those trajectories (the faster of
-  two short ``train_round`` calls on the minibatches of one that compiled it first: a run's
-  learner loads compiled loops from the disk cache, estimator/fused.py), and the windows per second of scoring the store (deployment loss and loss by
-  origin round read every stored window once per round);
+- acting: steps per second of one round's budget over ``envs_per_actor`` copies (``store=False``),
+  on the true context (round 1) and with the estimator in the loop (the later rounds and the
+  deployment), and the mean episode length of round 1's trajectories;
+- training: seconds per gradient step of the run's protocol on round 1's trajectories (the faster
+  of two short ``train_round`` calls on the minibatches of one that compiled it first: a run's
+  learner loads compiled loops from the disk cache, estimator/fused.py), and the windows per
+  second of scoring the store (deployment loss and loss by origin round read every stored window
+  once per round); the adaptive rule trains one more copy per candidate alpha at each round;
 - evaluation: seconds per deterministic episode of the evaluation protocol, timed on one wave of
-  episodes as wide as a run's actor evaluates at once (J* and the baselines from the artifact
-  where the protocol matches its table; else three more passes).
+  episodes as wide as a run's actor evaluates at once, with the estimator's networks run at every
+  step and the policy told the true context (J* and the baselines from the artifact where the
+  protocol matches its table; else three more passes).
 
 A run's phases are then its budgets divided by those rates: collection of ``rounds x
-samples_per_round`` steps over ``actors`` actors plus the deployment collection, ``rounds x
-train_steps`` gradient steps (the epochs protocols: their cap, so an upper bound), the stored
+samples_per_round`` steps (the first round's at its own rate) over ``actors`` actors plus the
+deployment collection, ``rounds x train_steps`` gradient steps (the epochs protocols: their cap,
+so an upper bound; the adaptive rule's candidates as many again each), the stored
 windows scored each round (random deletion's expected survivors), and the evaluation episodes;
 plus a run's start-up (the child's imports, joining the cluster, starting its actors, loading the
 policy and the compiled steps) and its learner's first loading of the compiled loops, the two
@@ -56,6 +59,9 @@ class Rates:
     """What one measurement of an (environment, estimator, protocol) found."""
 
     act_steps_per_second: float
+    """Collection with the estimator in the loop (rounds after the first, the deployment)."""
+    true_context_steps_per_second: float
+    """Round 1's collection, on the true context."""
     mean_episode_steps: float
     seconds_per_gradient_step: float
     score_windows_per_second: float
@@ -71,7 +77,7 @@ def measure(cfg: RunConfig) -> Rates:
     """Time the real acting, training and scoring code for ``cfg`` (a few seconds)."""
     import torch
 
-    from ..envs import get_spec, normalise, steps_one_by_one
+    from ..envs import get_spec, normalise
     from ..estimator.training import loss_on, make_example, train_round
     from ..estimator.weights import serialise
     from ..policy import UniversalPolicy
@@ -86,16 +92,21 @@ def measure(cfg: RunConfig) -> Rates:
     try:
         worker.apply_weights(1, *serialise(worker.model, worker.ident, version=1, round_=1))
         worker.collect(2, ACT_STEPS // 2, store=False)  # warm-up: first calls allocate
-        steps = ACT_STEPS
-        if not steps_one_by_one(worker.venv):
-            # A batch is stepped whole, idle copies too: with a budget that fills few copies most
-            # of each step is idle (Acrobot's 2,000 steps filled 4 of 32 copies, and the collect
-            # term came out 3.5x the grid's). Fill every copy, as a round's budget does.
-            steps = max(ACT_STEPS, min(cfg.samples_per_round, cfg.envs_per_actor * worker.max_len))
-        rep = worker.collect(2, steps, store=False)
+        # A round's own budget, or enough to fill every copy: a copy starts only with a whole
+        # episode's steps reserved, so a short budget acts with few copies (LunarLander's 2,000
+        # steps ran 2 of 32 copies, and the collect term came out 3.5x the grid's; a batch is
+        # stepped whole, idle copies too: Acrobot's 2,000 steps filled 4 of 32), and its few, cut
+        # trajectories priced a recurrent step at 0.2-0.8x a run's from call to call (a step
+        # pads to its chunk's longest trajectory; docs/benchmarks.md, "The paper-scale sweep").
+        steps = max(ACT_STEPS, min(cfg.samples_per_round, cfg.envs_per_actor * worker.max_len))
+        # Round 1 acts on the true context: its rate is round 1's, and its trajectories (seeded,
+        # the same at every call) are as long as a good estimator's, where the untrained
+        # estimator's of round 2 (a random initialisation) changed from call to call.
+        first = worker.collect(1, steps, store=False)
+        rep = worker.collect(2, steps, store=False)  # the estimator in the loop: the later rounds
     finally:
         worker.close()
-    trajs = rep.kept
+    trajs = first.kept
     spec = get_spec(cfg.env)
     ex = [make_example(worker.ident.layout, t.observations, t.actions,
                        normalise(spec, cfg.features, t.context[None, :])[0]) for t in trajs]
@@ -128,14 +139,37 @@ def measure(cfg: RunConfig) -> Rates:
     k = min(len(rows), width)
     episodes = max(1, width // k)
     layout = worker.ident.layout
+    norm = lambda c: normalise(spec, cfg.features, c)  # noqa: E731
     t2 = time.perf_counter()
-    evaluate_returns(policy, rows[:k], lambda c: EstimatorProvider(model, layout, len(c)), episodes, cfg.eval_seed,
-                     max_steps=policy.j_star_data().get("max_steps"))
+    evaluate_returns(policy, rows[:k], lambda c: _PricedTrueContext(EstimatorProvider(model, layout, len(c)), norm(c)),
+                     episodes, cfg.eval_seed, max_steps=policy.j_star_data().get("max_steps"))
     per_episode = (time.perf_counter() - t2) / (k * episodes)
     return Rates(act_steps_per_second=rep.steps / max(rep.seconds, 1e-9),
+                 true_context_steps_per_second=first.steps / max(first.seconds, 1e-9),
                  mean_episode_steps=float(np.mean([t.steps for t in full])),
                  seconds_per_gradient_step=step_s, score_windows_per_second=score_rate,
                  eval_seconds_per_episode=per_episode)
+
+
+class _PricedTrueContext:
+    """The estimator's whole cost, the true context's episodes: every estimate is computed and
+    dropped, and the policy acts on the slot's real context. An evaluation's time follows its
+    episodes' lengths; the measurement's own estimator (randomly initialised, barely trained) acts
+    otherwise than a run's trained one and otherwise in every call, while J*'s episodes are the
+    same in every call and the ones a good estimator's come near."""
+
+    def __init__(self, provider, contexts_norm: np.ndarray):
+        self._p, self._c = provider, np.asarray(contexts_norm, np.float32)
+
+    def reset(self, mask: np.ndarray, obs: np.ndarray) -> None:
+        self._p.reset(mask, obs)
+
+    def estimate(self, obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        self._p.estimate(obs, rows)
+        return self._c if rows is None else self._c[rows]
+
+    def observe(self, actions: np.ndarray) -> None:
+        self._p.observe(actions)
 
 
 def _eval_episodes(cfg: RunConfig, policy) -> int:
@@ -152,8 +186,9 @@ def run_cost(cfg: RunConfig, rates: Rates) -> dict[str, float]:
     """Seconds per phase of one run under the measured ``rates`` (see the module docstring)."""
     from ..policy import UniversalPolicy
 
-    act = rates.act_steps_per_second
-    collect = (cfg.rounds * cfg.samples_per_round + cfg.deployment_steps) / (act * cfg.actors)
+    collect = (cfg.samples_per_round / rates.true_context_steps_per_second
+               + ((cfg.rounds - 1) * cfg.samples_per_round + cfg.deployment_steps) / rates.act_steps_per_second
+               ) / cfg.actors
     a = 1.0 if cfg.deletion in ("uniform", "none", "age-weighted") else cfg.alpha
     # windows the store holds when round i trains (random deletion's expected survivors)
     held = [sum(a ** (i - r) for r in range(1, i + 1)) * cfg.samples_per_round for i in range(1, cfg.rounds + 1)]

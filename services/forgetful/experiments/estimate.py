@@ -96,7 +96,7 @@ def measure(cfg: RunConfig) -> Rates:
         # episode's steps reserved, so a short budget acts with few copies (LunarLander's 2,000
         # steps ran 2 of 32 copies, and the collect term came out 3.5x the grid's; a batch is
         # stepped whole, idle copies too: Acrobot's 2,000 steps filled 4 of 32), and its few, cut
-        # trajectories priced a recurrent step at 0.2-0.8x a run's from call to call (a step
+        # trajectories priced a recurrent step at 0.2-0.6x a run's from call to call (a step
         # pads to its chunk's longest trajectory; docs/benchmarks.md, "The paper-scale sweep").
         steps = max(ACT_STEPS, min(cfg.samples_per_round, cfg.envs_per_actor * worker.max_len))
         # Round 1 acts on the true context: its rate is round 1's, and its trajectories (seeded,

@@ -227,18 +227,84 @@ def _forward_fns(model: nn.Module, recurrent: bool):
         return mlp
 
     kind = _rnn_structure(model)
-    seq = _lstm_seq() if kind == "lstm" else _gru_seq()
+    seq_prefix, seq_whole = _lstm_seq() if kind == "lstm" else _gru_seq()
 
-    def rnn(p, x):  # x (B, T, D) -> (B, T, F)
+    def rnn(p, x, length=None):  # x (B, T, D) -> (B, T, F); the recurrence over x's first ``length`` steps (all: None)
         B, T, D = x.shape
         # the input projections of every step in one 2-D product (they do not depend on the
         # state), time-major for the scan
         xt = jnp.swapaxes(x, 0, 1).reshape(T * B, D)
         gi = (xt @ p["rnn.weight_ih_l0"].T + p["rnn.bias_ih_l0"]).reshape(T, B, -1)
-        hs = seq(p["rnn.weight_hh_l0"], p["rnn.bias_hh_l0"], gi).reshape(T * B, -1)
+        w_hh, b_hh = p["rnn.weight_hh_l0"], p["rnn.bias_hh_l0"]
+        hs = (seq_whole(w_hh, b_hh, gi) if length is None else seq_prefix(w_hh, b_hh, gi, length)).reshape(T * B, -1)
         out = (hs @ p["head.weight"].T + p["head.bias"]).reshape(T, B, -1)
         return jnp.swapaxes(out, 0, 1)
     return rnn
+
+
+def _scan(cell, init, xs, length, unroll: int, reverse: bool = False):
+    """``jax.lax.scan(cell, init, xs, reverse=reverse, unroll=unroll)``'s outputs, over all T steps
+    of ``xs`` (``length`` None) or over the first ``length`` (traced) only, the later steps'
+    outputs zeros. A trajectory's padding (mask 0) needs no recurrence: its outputs get no weight
+    in the loss and the backward pass's carry through it is exactly zero, so a round's weights
+    come out the same to the bit (measured on LunarLander rounds: docs/benchmarks.md). ``unroll``
+    steps are done an iteration (a block may run past ``length`` into the padding, as the whole
+    scan did, never past T: the steps are padded to a multiple of ``unroll``)."""
+    jax, jnp = _import_jax()
+    if length is None:
+        return jax.lax.scan(cell, init, xs, reverse=reverse, unroll=unroll)[1]
+    tmap = jax.tree_util.tree_map
+    T = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    Tp = -(-T // unroll) * unroll
+    xs = tmap(lambda a: jnp.pad(a, [(0, Tp - T)] + [(0, 0)] * (a.ndim - 1)), xs)
+    out = jax.eval_shape(lambda c, x: cell(c, x)[1], init, tmap(lambda a: a[0], xs))
+    ys = tmap(lambda o: jnp.zeros((Tp,) + o.shape, o.dtype), out)
+    blocks = (jnp.minimum(length, T) + unroll - 1) // unroll
+
+    def body(k, state):
+        carry, ys = state
+        for u in range(unroll):
+            t = (blocks * unroll - 1 - (k * unroll + u)) if reverse else k * unroll + u
+            carry, y = cell(carry, tmap(lambda a: jax.lax.dynamic_index_in_dim(a, t, keepdims=False), xs))
+            ys = tmap(lambda Y, v: jax.lax.dynamic_update_index_in_dim(Y, v, t, 0), ys, y)
+        return carry, ys
+    _, ys = jax.lax.fori_loop(0, blocks, body, (init, ys))
+    return tmap(lambda Y: Y[:T], ys)
+
+
+def _with_vjp(forward, backward):
+    """``(seq_prefix, seq_whole)``: ``hs = seq_prefix(w_hh, b_hh, gi, length)`` (the recurrence
+    over the first ``length`` steps) and ``hs = seq_whole(w_hh, b_hh, gi)`` (over all), each with
+    the hand-written backward pass. ``forward(w_hh, b_hh, gi, length)`` returns ``(hs, ...)``, all
+    of it kept for ``backward(w_hh, saved, length, d_hs) -> (d_w_hh, d_b_hh, d_gi)``."""
+    jax, _ = _import_jax()
+
+    @jax.custom_vjp
+    def seq_prefix(w_hh, b_hh, gi, length):
+        return forward(w_hh, b_hh, gi, length)[0]
+
+    def fwd_prefix(w_hh, b_hh, gi, length):
+        saved = forward(w_hh, b_hh, gi, length)
+        return saved[0], (w_hh, saved, length)
+
+    def bwd_prefix(res, d_hs):
+        w_hh, saved, length = res
+        # an integer argument has no cotangent: float0 zeros of its shape
+        return (*backward(w_hh, saved, length, d_hs), np.zeros(np.shape(length), dtype=jax.dtypes.float0))
+    seq_prefix.defvjp(fwd_prefix, bwd_prefix)
+
+    @jax.custom_vjp
+    def seq_whole(w_hh, b_hh, gi):
+        return forward(w_hh, b_hh, gi, None)[0]
+
+    def fwd_whole(w_hh, b_hh, gi):
+        saved = forward(w_hh, b_hh, gi, None)
+        return saved[0], (w_hh, saved)
+
+    def bwd_whole(res, d_hs):
+        return backward(res[0], res[1], None, d_hs)
+    seq_whole.defvjp(fwd_whole, bwd_whole)
+    return seq_prefix, seq_whole
 
 
 #: time steps per iteration of the GRU's scans: 8 tripled the compile time (4 s to 13 s a chunk
@@ -251,8 +317,9 @@ LSTM_UNROLL = 4
 
 
 def _lstm_seq():
-    """``hs = seq(w_hh, b_hh, gi)``: torch's one-layer LSTM from zero state over the projected
-    inputs ``gi`` (T, B, 4H) (gate order i, f, g, o), with a hand-written backward pass (BPTT).
+    """``(seq_prefix, seq_whole)`` (:func:`_with_vjp`): torch's one-layer LSTM from zero state over
+    the projected inputs ``gi`` (T, B, 4H) (gate order i, f, g, o), with a hand-written backward
+    pass (BPTT).
     The forward scan keeps h, c and the four gate activations of each step; everything of the
     backward pass that does not depend on its carry is computed over all steps at once, so the
     reverse scan carries only (dh, dc) and does one elementwise product and one (B, 4H) x (4H, H)
@@ -260,7 +327,7 @@ def _lstm_seq():
     jax, jnp = _import_jax()
     sig = jax.nn.sigmoid
 
-    def forward(w_hh, b_hh, gi):
+    def forward(w_hh, b_hh, gi, length):
         H = w_hh.shape[1]
         w_t = w_hh.T
 
@@ -274,19 +341,10 @@ def _lstm_seq():
             h_new = o * jnp.tanh(c_new)
             return (h_new, c_new), (h_new, c_new, jnp.concatenate([i, f, gg, o], axis=-1))
         z = jnp.zeros((gi.shape[1], H), gi.dtype)
-        _, res = jax.lax.scan(cell, (z, z), gi, unroll=LSTM_UNROLL)
-        return res
+        return _scan(cell, (z, z), gi, length, LSTM_UNROLL)
 
-    @jax.custom_vjp
-    def seq(w_hh, b_hh, gi):
-        return forward(w_hh, b_hh, gi)[0]
-
-    def fwd(w_hh, b_hh, gi):
-        hs, cs, acts = forward(w_hh, b_hh, gi)
-        return hs, (w_hh, hs, cs, acts)
-
-    def bwd(saved, d_hs):
-        w_hh, hs, cs, acts = saved
+    def backward(w_hh, saved, length, d_hs):
+        hs, cs, acts = saved
         H = w_hh.shape[1]
         zero = jnp.zeros_like(hs[:1])
         h_prev, c_prev = jnp.concatenate([zero, hs[:-1]]), jnp.concatenate([zero, cs[:-1]])
@@ -305,21 +363,20 @@ def _lstm_seq():
             da = jnp.concatenate([dc, dc, dc, dh], axis=-1) * gate_t
             return (da @ w_hh, dc * f_t), da
         z = jnp.zeros((d_hs.shape[1], H), d_hs.dtype)
-        _, da = jax.lax.scan(cell, (z, z), (d_hs, dc_from_dh, gate, f), reverse=True, unroll=LSTM_UNROLL)
+        da = _scan(cell, (z, z), (d_hs, dc_from_dh, gate, f), length, LSTM_UNROLL, reverse=True)
         d_w = jnp.einsum("tbg,tbh->gh", da, h_prev)
         return d_w, da.sum((0, 1)), da
-    seq.defvjp(fwd, bwd)
-    return seq
+    return _with_vjp(forward, backward)
 
 
 def _gru_seq():
-    """``hs = seq(w_hh, b_hh, gi)``: torch's one-layer GRU from zero state over the projected
-    inputs ``gi`` (T, B, 3H) (gate order r, z, n; ``n = tanh(i_n + r * (W_hn h + b_hn))``), with a
+    """``(seq_prefix, seq_whole)`` (:func:`_with_vjp`): torch's one-layer GRU from zero state over
+    the projected inputs ``gi`` (T, B, 3H) (gate order r, z, n; ``n = tanh(i_n + r * (W_hn h + b_hn))``), with a
     hand-written backward pass as for the LSTM."""
     jax, jnp = _import_jax()
     sig = jax.nn.sigmoid
 
-    def forward(w_hh, b_hh, gi):
+    def forward(w_hh, b_hh, gi, length):
         H = w_hh.shape[1]
         w_t = w_hh.T
 
@@ -331,19 +388,10 @@ def _gru_seq():
             n = jnp.tanh(g_in[:, 2 * H:] + r * hn)
             h_new = (1.0 - z) * n + z * h
             return h_new, (h_new, h, r, z, n, hn)
-        _, res = jax.lax.scan(cell, jnp.zeros((gi.shape[1], H), gi.dtype), gi, unroll=UNROLL)
-        return res
+        return _scan(cell, jnp.zeros((gi.shape[1], H), gi.dtype), gi, length, UNROLL)
 
-    @jax.custom_vjp
-    def seq(w_hh, b_hh, gi):
-        return forward(w_hh, b_hh, gi)[0]
-
-    def fwd(w_hh, b_hh, gi):
-        res = forward(w_hh, b_hh, gi)
-        return res[0], (w_hh, res[1:])
-
-    def bwd(saved, d_hs):
-        w_hh, (h_prev, r, z, n, hn) = saved
+    def backward(w_hh, saved, length, d_hs):
+        _, h_prev, r, z, n, hn = saved
         H = w_hh.shape[1]
 
         def cell(dh_next, xs):
@@ -355,11 +403,10 @@ def _gru_seq():
             dgh = jnp.concatenate([dar, daz, dan * r], axis=-1)
             dgi = jnp.concatenate([dar, daz, dan], axis=-1)
             return dh * z + dgh @ w_hh, (dgi, dgh)
-        _, (dgi, dgh) = jax.lax.scan(cell, jnp.zeros((d_hs.shape[1], H), d_hs.dtype),
-                                     (d_hs, h_prev, r, z, n, hn), reverse=True, unroll=UNROLL)
+        dgi, dgh = _scan(cell, jnp.zeros((d_hs.shape[1], H), d_hs.dtype), (d_hs, h_prev, r, z, n, hn), length,
+                         UNROLL, reverse=True)
         return jnp.einsum("tbg,tbh->gh", dgh, h_prev), dgh.sum((0, 1)), dgi
-    seq.defvjp(fwd, bwd)
-    return seq
+    return _with_vjp(forward, backward)
 
 
 _COMPILED: dict = {}
@@ -376,46 +423,53 @@ def _chunk_fn(model: nn.Module, recurrent: bool, lr: float):
     fwd = _forward_fns(model, recurrent)
     tmap = jax.tree_util.tree_map
 
-    if recurrent:
-        def loss_fn(p, xb, yb, mb):
-            se = ((fwd(p, xb) - yb[:, None, :]) ** 2).mean(-1)
-            return (se * mb).sum() / mb.sum()
-    else:
-        def loss_fn(p, xb, yb, wb):
-            se = ((fwd(p, xb) - yb) ** 2).mean(-1)  # per row, mean over features
-            return (se * wb).sum() / wb.sum()
+    def make_run(group: bool):
+        if recurrent:
+            def loss_fn(p, xb, yb, mb):
+                # one model: the recurrence runs over the batch's longest trajectory only, not the
+                # chunk's padded length (the steps after it carry no weight and give no
+                # gradient). A group keeps the whole scans: under vmap a loop whose length differs
+                # by model copies every model's whole state at each step (17x slower, measured),
+                # and one length for all (their longest) gained nothing on LunarLander's data
+                length = None if group else (mb > 0).sum(1).max()
+                se = ((fwd(p, xb, length) - yb[:, None, :]) ** 2).mean(-1)
+                return (se * mb).sum() / mb.sum()
+        else:
+            def loss_fn(p, xb, yb, wb):
+                se = ((fwd(p, xb) - yb) ** 2).mean(-1)  # per row, mean over features
+                return (se * wb).sum() / wb.sum()
 
-    grad = jax.value_and_grad(loss_fn)
+        grad = jax.value_and_grad(loss_fn)
 
-    def step(carry, data):
-        p, (m, v) = carry
-        (step_size, bc2_sqrt), batch = data[:2], data[2:]
-        loss, g = grad(p, *batch)
-        # torch.optim.Adam (foreach, no weight decay, no amsgrad), operation for operation:
-        # m.lerp_(g, 1 - beta1); v.mul_(beta2).addcmul_(g, g, 1 - beta2);
-        # p.addcdiv_(m, v.sqrt() / sqrt(bc2) + eps, value=-lr / bc1)
-        m = tmap(lambda m_, g_: m_ + (1 - BETAS[0]) * (g_ - m_), m, g)
-        v = tmap(lambda v_, g_: v_ * BETAS[1] + (1 - BETAS[1]) * (g_ * g_), v, g)
-        p = tmap(lambda p_, m_, v_: p_ - step_size * (m_ / (jnp.sqrt(v_) / bc2_sqrt + EPS)), p, m, v)
-        return (p, (m, v)), loss
+        def step(carry, data):
+            p, (m, v) = carry
+            (step_size, bc2_sqrt), batch = data[:2], data[2:]
+            loss, g = grad(p, *batch)
+            # torch.optim.Adam (foreach, no weight decay, no amsgrad), operation for operation:
+            # m.lerp_(g, 1 - beta1); v.mul_(beta2).addcmul_(g, g, 1 - beta2);
+            # p.addcdiv_(m, v.sqrt() / sqrt(bc2) + eps, value=-lr / bc1)
+            m = tmap(lambda m_, g_: m_ + (1 - BETAS[0]) * (g_ - m_), m, g)
+            v = tmap(lambda v_, g_: v_ * BETAS[1] + (1 - BETAS[1]) * (g_ * g_), v, g)
+            p = tmap(lambda p_, m_, v_: p_ - step_size * (m_ / (jnp.sqrt(v_) / bc2_sqrt + EPS)), p, m, v)
+            return (p, (m, v)), loss
 
-    def skip(carry, data):  # an unused step of the last chunk: nothing changes
-        return carry, jnp.zeros((), data[0].dtype)
+        def skip(carry, data):  # an unused step of the last chunk: nothing changes
+            return carry, jnp.zeros((), data[0].dtype)
 
-    def body(carry, data):
-        return jax.lax.cond(data[0], step, skip, carry, data[1:])
+        def body(carry, data):
+            return jax.lax.cond(data[0], step, skip, carry, data[1:])
 
-    def run(p, s, active, step_size, bc2_sqrt, *data):
-        (p, s), losses = jax.lax.scan(body, (p, s), (active, step_size, bc2_sqrt, *data))
-        return p, s, losses
+        def run(p, s, active, step_size, bc2_sqrt, *data):
+            (p, s), losses = jax.lax.scan(body, (p, s), (active, step_size, bc2_sqrt, *data))
+            return p, s, losses
+        return run
 
     # one run, and several runs' models of this architecture at once (stacked on a leading axis;
     # the step scalars and the active flags are shared, since every model of a group takes the
     # same number of steps, so the skip stays a branch under vmap)
-    _COMPILED[key] = (jax.jit(run), jax.jit(jax.vmap(run, in_axes=(0, 0, None, None, None) + (0,) * 3)))
+    _COMPILED[key] = (jax.jit(make_run(False)),
+                      jax.jit(jax.vmap(make_run(True), in_axes=(0, 0, None, None, None) + (0,) * 3)))
     return _COMPILED[key]
-
-
 #: torch.optim.Adam's defaults
 BETAS, EPS = (0.9, 0.999), 1e-8
 

@@ -107,6 +107,44 @@ def test_padding_length_does_not_change_a_recurrent_round(arch: str) -> None:
     np.testing.assert_allclose(runs["fast", 100], runs["eager", 100], rtol=1e-4)
 
 
+@pytest.mark.parametrize("unroll", [1, 4])
+@pytest.mark.parametrize("reverse", [False, True])
+def test_a_scan_over_the_first_steps_equals_the_whole_scan_there(unroll: int, reverse: bool) -> None:
+    """``_scan`` with a length n: over its first m steps (n rounded up to the unroll), the whole
+    scan's outputs (forward) or a reverse scan's over ``xs[:m]`` (zero-padded past T) from the same
+    zero carry; zeros after m. Lengths that are not multiples of the unroll, 0, T, beyond T."""
+    import jax
+    import jax.numpy as jnp
+
+    from forgetful.estimator.fused import _scan
+
+    T, B, H = 13, 2, 3
+    xs = jnp.asarray(np.random.default_rng(0).normal(size=(T, B, H)), jnp.float32)
+
+    def cell(h, x):
+        h = jnp.tanh(h * 0.9 + x)
+        return h, (h, 2.0 * h)
+
+    h0 = jnp.zeros((B, H), jnp.float32)
+    run = jax.jit(lambda xs, n: _scan(cell, h0, xs, n, unroll, reverse))
+    padded = jnp.concatenate([xs, jnp.zeros((unroll, B, H), jnp.float32)])
+    for n in (0, 1, 5, 12, 13, 40):
+        got = run(xs, jnp.int32(n))
+        m = -(-min(n, T) // unroll) * unroll
+        if reverse:
+            want = jax.lax.scan(cell, h0, padded[:m], reverse=True)[1]
+        else:
+            want = jax.lax.scan(cell, h0, xs, unroll=unroll)[1]
+        k = min(m, T)
+        for g, w in zip(got, want):
+            assert g.shape == (T, B, H)
+            np.testing.assert_array_equal(np.asarray(g[:k]), np.asarray(w[:k]))
+            assert not np.asarray(g[k:]).any(), (n, "steps after the last block must stay zero")
+    whole = _scan(cell, h0, xs, None, unroll, reverse)
+    np.testing.assert_array_equal(np.asarray(whole[0]), np.asarray(jax.lax.scan(cell, h0, xs, reverse=reverse,
+                                                                                unroll=unroll)[1][0]))
+
+
 def test_written_back_weights_load_as_the_rollout_actors_load_them() -> None:
     rng = np.random.default_rng(2)
     spec = EstimatorSpec("lstm", D, F)

@@ -243,13 +243,15 @@ def _forward_fns(model: nn.Module, recurrent: bool):
 
 
 def _scan(cell, init, xs, length, unroll: int, reverse: bool = False):
-    """``jax.lax.scan(cell, init, xs, reverse=reverse, unroll=unroll)``'s outputs, over all T steps
-    of ``xs`` (``length`` None) or over the first ``length`` (traced) only, the later steps'
-    outputs zeros. A trajectory's padding (mask 0) needs no recurrence: its outputs get no weight
-    in the loss and the backward pass's carry through it is exactly zero, so a round's weights
-    come out the same to the bit (measured on LunarLander rounds: docs/benchmarks.md). ``unroll``
-    steps are done an iteration (a block may run past ``length`` into the padding, as the whole
-    scan did, never past T: the steps are padded to a multiple of ``unroll``)."""
+    """``jax.lax.scan(cell, init, xs, reverse=reverse, unroll=unroll)``'s outputs over all T steps
+    of ``xs`` (``length`` None), or over its first ``m`` steps only, ``m`` = ``length`` (traced)
+    rounded up to a multiple of ``unroll`` (the steps an iteration), the outputs after them zeros:
+    forward, those of the scan; in reverse, those of a reverse scan over ``xs[:m]`` (zero-padded
+    past T) from ``init``. A trajectory's padding (mask 0) needs no recurrence: its outputs get no
+    weight in the loss, and the backward pass's carry through it is exactly zero, so that reverse
+    scan gives the whole one's numbers and a round's weights come out the same to the bit
+    (measured on LunarLander rounds, docs/benchmarks.md; a variant that started the reverse scan
+    exactly at ``length`` did not: the LSTM's weights moved in their last bits)."""
     jax, jnp = _import_jax()
     if length is None:
         return jax.lax.scan(cell, init, xs, reverse=reverse, unroll=unroll)[1]

@@ -75,8 +75,9 @@ def main(config: str, out: str, steps: int = 40000) -> None:
         arrays["loss"] = np.array([rep.train_loss] + [r.train_loss for r in reps])
         np.savez(f"{out}-{est}.npz", **arrays)
         print(f"{est}: {len(ex)} trajectories (median {int(np.median(lengths))} steps, "
-              f"{(lengths >= lengths.max()).mean():.0%} at the longest, {lengths.max()}); {tcfg.steps} steps of "
-              f"batch {tcfg.batch_size}: one model {single[0]:.2f} / {single[1]:.2f} s, three together {together:.2f} s",
+              f"{(lengths >= lengths.max()).mean():.0%} at the longest, {lengths.max()}); {tcfg.steps} steps "
+              f"of batch {tcfg.batch_size}: one model {single[0]:.2f} / {single[1]:.2f} s, "
+              f"three together {together:.2f} s",
               flush=True)
 
 

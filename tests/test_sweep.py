@@ -215,6 +215,31 @@ def test_estimate_prints_a_time_per_phase_and_runs_nothing(tmp_path) -> None:
         emb.stop()
 
 
+def test_issue16_grid_file_holds_the_issues_400_runs() -> None:
+    """configs/issue16-grid.yaml: random deletion at four alphas x four estimators x five seeds on
+    the four classic environments, stale and uniform at 0.8 on Pendulum and LunarLander, the
+    shipped policies and the paper configs' settings."""
+    from collections import Counter
+
+    from forgetful.policy import shipped_policy_dir
+
+    root = Path(__file__).resolve().parents[1]
+    runs = load_sweep(root / "configs" / "issue16-grid.yaml").runs
+    assert len(runs) == 400
+    cells = Counter((r.env, r.deletion, r.alpha) for r in runs)
+    for env in ("pendulum", "acrobot", "mountaincar", "lunarlander"):
+        for a in (0.5, 0.8, 0.9, 1.0):
+            assert cells[env, "random", a] == 20, (env, a)
+    for env in ("pendulum", "lunarlander"):
+        assert cells[env, "stale", 0.8] == cells[env, "uniform", 0.8] == 20
+    assert sum(cells.values()) == 4 * 80 + 2 * 40
+    assert {(r.estimator, r.seed) for r in runs} == {(e, s) for e in ("mlp-wide", "mlp-narrow", "lstm", "gru")
+                                                     for s in range(5)}
+    for r in runs:
+        assert r.policy_dir() == shipped_policy_dir(r.env, r.features), r.env
+        assert (r.rounds, r.samples_per_round, r.eval_episodes, r.train_protocol) == (6, 20000, 10, "fixed-steps")
+
+
 def test_estimate_prices_round_one_at_its_own_rate_and_every_adaptive_candidate() -> None:
     from forgetful.experiments.estimate import LEARNER_LOAD_SECONDS, Rates, run_cost
     from forgetful.runtime.config import RunConfig

@@ -251,10 +251,23 @@ def _scan(cell, init, xs, length, unroll: int, reverse: bool = False):
     weight in the loss, and the backward pass's carry through it is exactly zero, so that reverse
     scan gives the whole one's numbers and a round's weights come out the same to the bit
     (measured on LunarLander rounds, docs/benchmarks.md; a variant that started the reverse scan
-    exactly at ``length`` did not: the LSTM's weights moved in their last bits)."""
+    exactly at ``length`` did not: the LSTM's weights moved in their last bits). A ``length`` that
+    covers all T steps takes the whole scan (a ``lax.cond``): on trajectories that all last as
+    long, the loop ran up to 15% slower than the scan."""
     jax, jnp = _import_jax()
-    if length is None:
+
+    def whole(xs):
         return jax.lax.scan(cell, init, xs, reverse=reverse, unroll=unroll)[1]
+    if length is None:
+        return whole(xs)
+    return jax.lax.cond(length >= jax.tree_util.tree_leaves(xs)[0].shape[0], whole,
+                        lambda xs: _prefix(cell, init, xs, length, unroll, reverse), xs)
+
+
+def _prefix(cell, init, xs, length, unroll: int, reverse: bool):
+    """:func:`_scan` over the first ``length`` steps (rounded up to the unroll): a loop of that many
+    iterations, each step's input read and its output written at its index."""
+    jax, jnp = _import_jax()
     tmap = jax.tree_util.tree_map
     T = jax.tree_util.tree_leaves(xs)[0].shape[0]
     Tp = -(-T // unroll) * unroll

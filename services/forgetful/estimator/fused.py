@@ -14,7 +14,9 @@ the caller's, whichever executor runs them.
   forward functions are derived from the torch module's own layers and parameter tensors
   (``nn.Sequential`` of ``Linear``/``ReLU``; one-layer ``nn.LSTM``/``nn.GRU`` with torch's gate
   order and biases, then a ``Linear`` head), so there is one definition of each architecture and
-  the weights file the rollout actors load is the module's own ``state_dict``.
+  the weights file the rollout actors load is the module's own ``state_dict``. A recurrent
+  step runs its recurrence over its own batch's longest trajectory, not its chunk's padding
+  (:func:`_scan`; the same weights to the bit).
   Adam is torch's, operation for operation, with its bias corrections in double precision (as
   torch computes them), so the two agree to float rounding (optax's float32 bias corrections
   do not: 1e-3 apart after 200 MLP steps).
@@ -485,6 +487,8 @@ def _chunk_fn(model: nn.Module, recurrent: bool, lr: float):
     _COMPILED[key] = (jax.jit(make_run(False)),
                       jax.jit(jax.vmap(make_run(True), in_axes=(0, 0, None, None, None) + (0,) * 3)))
     return _COMPILED[key]
+
+
 #: torch.optim.Adam's defaults
 BETAS, EPS = (0.9, 0.999), 1e-8
 

@@ -3,12 +3,16 @@ the estimator provider alike, and refuses what it cannot run exactly."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 from torch import nn
 
+from forgetful.errors import ForgetfulError
 from forgetful.estimator.features import HistoryLayout
 from forgetful.estimator.models import EstimatorSpec, build
 from forgetful.estimator.online import EstimatorProvider
@@ -85,6 +89,35 @@ def test_continuous_ppo_keeps_the_sb3_path() -> None:
     acts = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
     policy = algos.build_policy("ppo", space, acts, {"net_arch": [8], "activation": "tanh"})
     assert SB3Net("ppo", policy, {})._fast is None
+
+
+def test_a_rebuilt_policy_has_no_optimiser_to_step() -> None:
+    space = gym.spaces.Box(-np.inf, np.inf, (4,), np.float32)
+    policy = algos.build_policy("sac", space, gym.spaces.Box(-1.0, 1.0, (2,), np.float32), {"net_arch": [8]})
+    for opt in (policy.actor.optimizer, policy.critic.optimizer):
+        assert isinstance(opt, algos.ActingOnly)
+        with pytest.raises(ForgetfulError, match="acts only"):
+            opt.step()
+
+
+def test_loading_and_acting_with_every_shipped_policy_leaves_torch_dynamo_unimported() -> None:
+    """Building a torch optimiser imports torch._dynamo (about 2 s of every process that loads a
+    policy: a sweep's run child and its rollout actor); a policy rebuilt to act builds none."""
+    code = """
+import sys
+import numpy as np
+from forgetful.policy.shipped import shipped_policies
+from forgetful.policy.universal import UniversalPolicy
+for env, feats, folder in shipped_policies():
+    p = UniversalPolicy.load(folder)
+    a = p.act(np.zeros((3, p.state_dim), np.float32), np.zeros((3, len(feats)), np.float32))
+    assert len(a) == 3, (env, a)
+print(len(shipped_policies()), "torch._dynamo" in sys.modules)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    n, dynamo = out.stdout.split()
+    assert int(n) >= 4 and dynamo == "False", out.stdout
 
 
 @pytest.mark.parametrize("arch", ["mlp-narrow", "mlp-wide"])

@@ -183,10 +183,27 @@ def inference_state(algo: str, state: dict) -> dict:
     return {k: v for k, v in state.items() if k.startswith(pre)}
 
 
+class ActingOnly:
+    """The optimiser a rebuilt policy holds: none. SB3's policies build one in their constructor,
+    but a rebuilt policy only acts (training continues from policy/checkpoint.py's state, never from
+    an artifact), and constructing any torch optimiser imports ``torch._dynamo``, about 2 s of every
+    process that loads a policy (a sweep's run child and its rollout actor, docs/benchmarks.md)."""
+
+    def __init__(self, params, **_):
+        pass
+
+    def step(self, *_, **__):
+        raise ForgetfulError("a policy rebuilt from an artifact acts only; it has no optimiser to step")
+
+    zero_grad = step
+
+
 def build_policy(algo: str, observation_space: gym.Space, action_space: gym.Space, policy_kwargs: dict[str, Any]):
-    """A fresh SB3 policy (random weights) for the given spaces and JSON policy kwargs."""
+    """A fresh SB3 policy (random weights) for the given spaces and JSON policy kwargs, for acting:
+    its optimiser is :class:`ActingOnly`."""
     cls = policy_class(algo)
-    return cls(observation_space, action_space, lambda _: 0.0, **torch_policy_kwargs(policy_kwargs))
+    return cls(observation_space, action_space, lambda _: 0.0, optimizer_class=ActingOnly,
+               **torch_policy_kwargs(policy_kwargs))
 
 
 def space_to_json(space: gym.Space) -> dict[str, Any]:

@@ -69,13 +69,16 @@ def _sweep(cfg: Path, out: Path, ray_tmp: str, *extra: str, **kw) -> subprocess.
 
 
 def _children_alive(out: Path) -> list[int]:
+    """Processes that are run children of the sweep in ``out``: started with its run folder on
+    their command line, or (forked by the sweep's fork server) writing their output into it."""
     alive = []
     for c in Path("/proc").glob("[0-9]*/cmdline"):
         try:
             cmd = c.read_bytes()
+            stdout = os.readlink(c.parent / "fd" / "1")
         except OSError:
             continue
-        if b"experiments.sweep" in cmd and str(out).encode() in cmd:
+        if (b"experiments.sweep" in cmd and str(out).encode() in cmd) or stdout.startswith(f"{out}/runs/"):
             alive.append(int(c.parent.name))
     return alive
 
@@ -173,6 +176,60 @@ def test_sweep_runs_in_parallel_survives_sigterm_and_resumes(tmp_path, ray_tmp) 
     res_after = json.loads((out / "runs" / victim / "result.json").read_text())
     assert res_after["rounds"] == res_before["rounds"]
     assert res_after["robustness_gap"]["mean"] == pytest.approx(res_before["robustness_gap"]["mean"])
+
+
+@pytest.mark.slow
+def test_run_children_die_when_the_sweep_is_killed(tmp_path, ray_tmp, redis_factory) -> None:
+    """SIGKILL leaves the sweep no chance to stop its children: the fork server they were forked
+    from exits with it, and each child, whose parent that is, gets its death signal."""
+    server = redis_factory()
+    cfg = _tiny_yaml(tmp_path / "tiny.yaml", rounds=6)
+    out = tmp_path / "sweep"
+    p = _sweep(cfg, out, ray_tmp, "--parallel", "2", "--redis", server.url)
+    # Killed once both runs are in their rounds: a child in ``ray.init`` would first wait out its
+    # connection to the dead cluster (about 35 s in Ray's C++ client) before it handles the signal.
+    def in_rounds() -> int:
+        return sum("round 1/" in f.read_text() for f in out.glob("runs/*/run.log"))
+
+    deadline = time.time() + 120
+    while time.time() < deadline and p.poll() is None and (len(_children_alive(out)) < 2 or in_rounds() < 2):
+        time.sleep(0.2)
+    children = _children_alive(out)
+    assert p.poll() is None and len(children) == 2, p.communicate()[0]
+    p.kill()
+    p.wait(timeout=30)
+    deadline = time.time() + 30
+    while time.time() < deadline and _children_alive(out):
+        time.sleep(0.2)
+    assert not _children_alive(out), children
+
+
+def test_a_forked_child_has_the_run_modules_and_its_own_output_and_environment(tmp_path) -> None:
+    from forgetful.experiments import children
+
+    log = tmp_path / "child.log"
+    env = {**os.environ, "FORGETFUL_PROBE": "forked"}
+    child = children.start_child(["child", "--help"], str(log), env)
+    assert child.wait(timeout=120) == 0 and child.returncode == 0
+    assert "The run's folder" in log.read_text()  # the child command's own output, in its log
+    code = children.start_child(["child", str(tmp_path / "no-such-run")], str(log), env).wait(timeout=120)
+    assert code != 0 and "no-such-run" in log.read_text()
+    # what the fork server loaded and the environment each child is given
+    probe = tmp_path / "probe.json"
+    proc = children._context().Process(target=_probe_child, args=(str(probe), env))
+    proc.start()
+    proc.join(120)
+    seen = json.loads(probe.read_text())
+    assert set(children.CHILD_PRELOAD) <= set(seen["modules"]) and "torch" in seen["modules"]
+    assert "jax" not in seen["modules"]  # never imported before a fork
+    assert seen["omp"] == "1"
+
+
+def _probe_child(path: str, env: dict) -> None:
+    import multiprocessing.forkserver  # noqa: F401
+
+    with open(path, "w") as f:
+        json.dump({"modules": sorted(sys.modules), "omp": os.environ.get("OMP_NUM_THREADS")}, f)
 
 
 def test_cpu_sampler_counts_a_childs_cpu_time_and_keeps_it_after_it_exits() -> None:

@@ -22,13 +22,14 @@ that is a list is an axis, a scalar is one value, and a block overrides ``settin
 union of the blocks' products, deduplicated by run id. Sweeps default to ``actors: 1`` so that
 several runs fit on a few cores.
 
-How runs execute (and why): each run is a separate ``python -m forgetful.experiments.sweep child``
-process, a Ray *driver* that joins the sweep's cluster (its rollout and learner actors run there) and
-the sweep's Redis. A run that crashes, leaks memory or is killed cannot take the sweep or other runs
+How runs execute (and why): each run is a separate process running ``python -m
+forgetful.experiments.sweep child`` (forked with its modules imported, ``children.py``), a Ray
+*driver* that joins the sweep's cluster (its rollout and learner actors run there) and the sweep's
+Redis. A run that crashes, leaks memory or is killed cannot take the sweep or other runs
 with it, its log is its own file, and resuming it is exactly ``forgetful run --resume``
 (``Run.resume``, one ``RunState``). Nesting the coordinator inside a Ray task would save a process
 start per run but would put a long-lived driver inside a worker slot and couple failures. Children
-die with the sweep (``PR_SET_PDEATHSIG``).
+die with the sweep (``PR_SET_PDEATHSIG`` on their parent, the fork server, which exits with it).
 
 Invariants:
   * the folder of a run is ``DIR/runs/<run_id>/``; ``result.json`` there means finished, and a
@@ -62,6 +63,7 @@ from ..runtime.options import command
 from ..runtime.reports import RESULT_FILE
 from ..runtime.services import ServiceOptions, Services
 from ..runtime.state import STATE_FILE, RunState
+from .children import Child, start_child
 from .utilisation import CpuSampler
 
 #: Top-level keys of a sweep file.
@@ -272,7 +274,7 @@ class RunStatus:
     cfg: RunConfig
     dir: Path
     state: str = "queued"  # queued, running, done, skipped, failed, interrupted
-    proc: subprocess.Popen | None = None
+    proc: Child | None = None
     started: float = 0.0
     seconds: float = 0.0
     message: str = ""
@@ -340,13 +342,10 @@ class Sweep:
         env = dict(os.environ)
         env.setdefault("OMP_NUM_THREADS", "1")  # evaluation runs in the driver; cores are shared
         env.pop("RAY_ADDRESS", None)
-        cmd = [sys.executable, "-m", "forgetful.experiments.sweep", "child", str(rs.dir),
-               "--redis", self._redis_url, "--ray-address", self._ray_address, "--parent-pid", str(os.getpid())]
-        log = open(rs.dir / LOG_FILE, "ab")
-        log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} {'resume' if rs.resumed else 'start'}\n".encode())
-        log.flush()
-        rs.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env)
-        log.close()
+        args = ["child", str(rs.dir), "--redis", self._redis_url, "--ray-address", self._ray_address]
+        with open(rs.dir / LOG_FILE, "ab") as log:
+            log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} {'resume' if rs.resumed else 'start'}\n".encode())
+        rs.proc = start_child(args, str(rs.dir / LOG_FILE), env)
         rs.state, rs.started = "running", time.time()
 
     def _finished(self, rs: RunStatus, rc: int) -> None:

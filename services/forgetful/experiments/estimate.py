@@ -45,9 +45,11 @@ from ..runtime.config import RunConfig
 ACT_STEPS = 2000
 TRAIN_STEPS = 72
 PHASES = ("start-up", "collect", "train", "score", "evaluate")
-#: Seconds from a run child's start to its first round: measured by configs/bench-sweep-cores.yaml
-#: on the 2-vCPU development machine, 2026-12-16 (docs/benchmarks.md, third pass): about 10 s
-START_UP_SECONDS = 10.0
+#: Seconds from a run child's start to its first round, two runs at once: configs/bench-sweep-cores.yaml
+#: on the 2-vCPU development machine, 2026-12-24, 7.0 and 7.5 s (medians of two calls; 11-14 s
+#: before the children were forked with their modules loaded; docs/benchmarks.md, "Run children
+#: forked with their modules loaded")
+START_UP_SECONDS = 7.5
 #: Seconds a run's learner spends once, in its first round, loading its compiled loops from the
 #: disk cache: round 1's training minus a later round's, 1.5-1.9 s for every estimator in the
 #: MountainCar and Acrobot grids of 2026-12-23 (docs/benchmarks.md); this process has them loaded.
